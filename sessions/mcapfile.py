@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import io
 import struct
+import threading
 import zlib
 from dataclasses import dataclass, field
 from typing import IO, Iterator, Optional
@@ -84,15 +85,17 @@ def _compress(data: bytes, compression: str, compressor) -> tuple[str, bytes]:
     return "", data
 
 
-_DECOMPRESSOR = None
+_DECOMPRESSORS = threading.local()
 
 
 def _zstd_decompressor():
-    # One decompressor per process: creating one per chunk costs as much as decompressing it.
-    global _DECOMPRESSOR
-    if _DECOMPRESSOR is None:
-        _DECOMPRESSOR = zstandard.ZstdDecompressor()
-    return _DECOMPRESSOR
+    # One decompressor per thread: creating one per chunk costs as much as decompressing it, and
+    # a ZstdDecompressor must not be used by two threads at once (python-zstandard's docs; sharing
+    # one crashed the interpreter when sessions were read from a thread pool).
+    d = getattr(_DECOMPRESSORS, "zstd", None)
+    if d is None:
+        d = _DECOMPRESSORS.zstd = zstandard.ZstdDecompressor()
+    return d
 
 
 def decompress_chunk(chunk: Chunk, *, validate_crc: bool = True) -> bytes:

@@ -70,6 +70,22 @@ def test_values_round_trip_exactly(recorded):
     assert set(lg["level"]) == {2} and list(lg["line"]) == list(range(len(lg)))
 
 
+def test_sessions_read_from_several_threads_at_once_read_the_same(recorded):
+    # A lab's own thread pool (or a Dask worker with threads) reading sessions: the readers must
+    # not share decompressor state (one shared zstd decompressor crashed the interpreter).
+    from concurrent.futures import ThreadPoolExecutor
+
+    path, _, _ = recorded
+    want = read_session(path).emg_V
+
+    def emg(_: int) -> np.ndarray:
+        return read_session(path).emg_V
+
+    with ThreadPoolExecutor(4) as pool:
+        for got in pool.map(emg, range(16)):
+            np.testing.assert_array_equal(got, want)
+
+
 def test_decode_reads_only_the_columns_asked_for(recorded):
     path, data, _ = recorded
     s = read_session(path)
