@@ -1080,15 +1080,16 @@ _PARALLEL_MIN_BYTES = 64 * 2**20
 def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers: int) -> list[tuple]:
     """``[work(f) for f in files]`` on this process and ``n_workers`` worker processes.
 
-    A worker process takes a second or two to start (numpy, pandas, Arrow, numba imports), so this
-    process does not wait for them: it works through the files from the back while the workers
+    A spawned worker takes a second or two to start (numpy, pandas, Arrow, numba imports; a forked
+    one a few hundredths, see :mod:`subjects.workers`), so this process does not wait for them: it works through the files from the back while the workers
     take them from the front, each worker one file at a time (the next is handed over the moment
     it finishes one), until the two ends meet. Which process analyses a file changes nothing in
     the result. An exception in a worker stops the handing out and is raised here.
     """
-    import multiprocessing
     import threading
     from concurrent.futures import ProcessPoolExecutor
+
+    from subjects.workers import worker_context
 
     outcomes: list[tuple | None] = [None] * len(files)
     cond = threading.Condition()
@@ -1110,9 +1111,10 @@ def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers:
         back -= 1
         return back
 
-    # spawn, not fork: the parent may hold Arrow or BLAS thread pools (e.g. right after a cohort
-    # run in the same process), which a forked child would inherit locked.
-    ctx = multiprocessing.get_context("spawn")
+    # Forked where that is safe (subjects.workers): the workers then start with this process's
+    # imports and compiled kernels instead of a second or two of their own. Decided before this
+    # function's threads exist: the pool forks all its workers at the first submit.
+    ctx = worker_context()
     with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
 
         def submit(i: int | None) -> None:

@@ -263,6 +263,9 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
     results: dict[int, dict[str, Any]] = {}
     blocks_per_subject = _blocks_per_subject(configs[0]) if configs else 1
     progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not show_progress, transient=False)
+    # The workers start before the progress bar's refresh thread does: they may then be forked
+    # (subjects.workers), which saves each a second of imports.
+    pool = _start_pool(configs, jobs, overwrite, resume, after) if jobs > 1 else None
     try:
         with progress:
             total = progress.add_task("cohort", total=len(configs) * blocks_per_subject)
@@ -275,25 +278,42 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
 
                     results[c.subject_id] = _after_session(after, c, run_or_exclude(c, overwrite=overwrite, resume=resume, progress=cb))
             else:
-                _run_parallel(configs, jobs, overwrite, resume, results, progress, tasks, total, after)
+                _run_parallel(pool, results, progress, tasks, total)
     except KeyboardInterrupt:
         Console(stderr=True).print(_interrupted_report(configs, results), highlight=False)
         raise
+    finally:
+        if pool is not None:
+            pool[0].shutdown(wait=False, cancel_futures=True)  # done already unless the bar failed to start
     return [results[c.subject_id] for c in configs]
 
 
-def _run_parallel(configs, jobs, overwrite, resume, results, progress, tasks, total, after=None) -> None:
+def _start_pool(configs, jobs, overwrite, resume, after=None) -> tuple:
+    """The cohort's worker pool with every subject submitted: ``(pool, futures, updates, stop)``.
+
+    Started before any thread of this process (:func:`subjects.workers.start_method`), its
+    processes forked or spawned at the first submit."""
+    from subjects.workers import worker_context
+
+    ctx = worker_context()
+    updates = ctx.Queue()
+    stop = ctx.Event()
+    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(updates, stop))
+    try:
+        futures = {pool.submit(_cohort_worker, c, overwrite, resume, after): c.subject_id for c in configs}
+    except BaseException:
+        pool.shutdown(wait=False, cancel_futures=True)
+        raise
+    return pool, futures, updates, stop
+
+
+def _run_parallel(started, results, progress, tasks, total) -> None:
     import os
     import signal
     import time
 
-    ctx = multiprocessing.get_context("spawn")
-    updates = ctx.Queue()
-    stop = ctx.Event()
-    pool = ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker, initargs=(updates, stop))
-    futures: dict = {}
+    pool, futures, updates, stop = started
     try:
-        futures = {pool.submit(_cohort_worker, c, overwrite, resume, after): c.subject_id for c in configs}
         pending = set(futures)
         while pending:
             try:

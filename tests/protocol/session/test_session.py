@@ -96,7 +96,10 @@ def test_device_tracks_the_plan_and_rf_follows_the_set(short_session):
     assert np.all(np.diff(means) > 0)  # more desired force, more true RF force
 
 
-def test_same_seed_same_bytes_whatever_jobs(tmp_path):
+@pytest.mark.parametrize("start", ["", "spawn"])
+def test_same_seed_same_bytes_whatever_jobs(tmp_path, monkeypatch, start):
+    # "": the workers forked where subjects.workers allows it; "spawn": fresh interpreters.
+    monkeypatch.setenv("ISOTONIC_START_METHOD", start)
     configs = lambda root: [_config(root, subject=s, seed=9) for s in (1, 2)]  # noqa: E731
     run_cohort(configs(tmp_path / "a"), jobs=1, show_progress=False)
     run_cohort(configs(tmp_path / "b"), jobs=2, show_progress=False)
