@@ -85,11 +85,15 @@ class Recruitment:
 @njit(cache=True, inline="always", error_model="numpy")
 def _dual_value(M, b, lo, hi, lam, kk, mu, v):  # mu: (k,) per-row elastic weights
     n = M.shape[1]
+    # v = M^T lam row by row: every v[i] gets the same sums in the same order (0 + M[0, i] lam[0] + ...)
+    # as a loop over i outside, and the inner loop over muscles vectorises.
+    l0 = lam[0]
     for i in range(n):
-        s = 0.0
-        for j in range(kk):
-            s += M[j, i] * lam[j]
-        v[i] = s
+        v[i] = 0.0 + M[0, i] * l0
+    for j in range(1, kk):
+        lj = lam[j]
+        for i in range(n):
+            v[i] += M[j, i] * lj
     psi = 0.0
     for i in range(n):
         c = min(max(v[i], lo[i]), hi[i])
