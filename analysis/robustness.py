@@ -215,21 +215,42 @@ class _QuasiStatic:
             tile = lambda a: np.tile(a, (P,) + (1,) * (a.ndim - 1))  # noqa: E731
             tiled = type(geo)(moment_arms_m=tile(geo.moment_arms_m), max_active_force_N=tile(geo.max_active_force_N),
                               passive_force_N=tile(geo.passive_force_N), clipped_samples=geo.clipped_samples * P)
-            cache[P] = (tiled, np.tile(np.full(M, self.hip), P), np.tile(self.knee, P), np.tile(np.full(M, self.ankle), P), tile(self.per_N))
+            hip_all, knee_all, ankle_all = np.tile(np.full(M, self.hip), P), np.tile(self.knee, P), np.tile(np.full(M, self.ankle), P)
+            # The leg's weight at these postures and the recruitment's moments per activation (fresh
+            # muscles) do not depend on the force profile nor on the seat rule: once per body and P.
+            from subjects.leg import gravity_torques
+
+            gravity = gravity_torques(self.body.subject.model, hip_all, knee_all, ankle_all)
+            fixed = self.body._fixed_problem(tiled, np.ones((P * M, len(self.body.muscles))))
+            cache[P] = (tiled, hip_all, knee_all, ankle_all, tile(self.per_N), gravity, fixed)
         return cache[P]
 
-    def __call__(self, actuator_force_N):
+    def __call__(self, actuator_force_N, *, drive_only: bool = False):
+        """The BodyResponse of the profiles (``drive_only``: only what the adaptive iteration reads,
+        :class:`_Drive`, the same numbers)."""
         body, knee = self.body, self.knee
         force = np.atleast_2d(np.asarray(actuator_force_N, float))
         if force.shape[1:] != knee.shape:
             raise IsotonicError("a force profile needs knee angles (M,), forces (M,) or (P, M) and device torques per newton (M, 3)")
         P, M = force.shape
-        geo, hip_all, knee_all, ankle_all, per_N_all = self._tiled(P)
-        demand, pressed = body.demand(hip_all, knee_all, ankle_all, per_N_all * force.reshape(-1)[:, None])
-        T = P * M
-        forces, activation, feasible, moments, residual = body._recruit(geo, demand, np.ones((T, len(body.muscles))), None)
+        geo, hip_all, knee_all, ankle_all, per_N_all, gravity, fixed = self._tiled(P)
+        demand, pressed = body.demand(hip_all, knee_all, ankle_all, per_N_all * force.reshape(-1)[:, None], gravity_Nm=gravity)
         # fs of 1 mHz: da/dt between angles vanishes, so the excitation equals the activation.
+        if drive_only:
+            return _Drive(*body._quasi_static_drive(fixed, demand, 1e-3))
+        T = P * M
+        forces, activation, feasible, moments, residual = body._recruit_fixed(fixed, demand)
         return body._response(forces, activation, feasible, moments, residual, demand, pressed, np.ones((T, 6)), 1e-3, geo.clipped_samples)
+
+
+@dataclass(frozen=True)
+class _Drive:
+    """The fields of a quasi-static BodyResponse that the adaptive iteration reads (T,) each."""
+
+    rf_force_N: np.ndarray
+    feasible: np.ndarray
+    target_excitation: np.ndarray
+    crosstalk_excitation: np.ndarray
 
 
 def constant_torque_force_N(set_plan: Mapping[str, Any]) -> np.ndarray:
@@ -333,7 +354,7 @@ def _iterate_adaptive(qs: "_QuasiStatic", subject, sets: "_AdaptiveSets", record
     resp = first_response
     for k in range(ADAPT_REPS):
         if resp is None:
-            resp = qs(F[:, sweep])
+            resp = qs(F[:, sweep], drive_only=True)
         rf = resp.rf_force_N.reshape(V * P, M)[:, ::-1]
         feasible &= resp.feasible.reshape(V * P, M).all(axis=1)
         rf_reps.append(rf)

@@ -391,6 +391,16 @@ class Geometry:
     clipped_samples: int = 0
 
 
+@dataclass(frozen=True)
+class _FixedProblem:
+    """:meth:`Body._fixed_problem`: a recruitment's demand-free parts at fixed postures and capacity."""
+
+    geo: Geometry
+    F_act: np.ndarray  # (T, n): capacity times the fresh maximal active force
+    moments: Any  # subjects.recruitment.PreparedMoments, solver row order
+    passive_moments: np.ndarray  # (T, 5), COORDINATES order
+
+
 # ----------------------------------------------------------------------------------------------
 # The bodies
 
@@ -485,8 +495,13 @@ class Body:
             return state
         return BodyState(fatigue_rest(self._fatigue_params, state.fatigue, duration_s))
 
-    def demand(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, device_torques_Nm) -> tuple[np.ndarray, np.ndarray]:
+    def demand(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, device_torques_Nm, *,
+               gravity_Nm: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """The muscles' moment demand (T, 5) in OpenSim rows and the seat's bound.
+
+        ``gravity_Nm`` (T, 3), optional: :func:`subjects.leg.gravity_torques` of this subject at these
+        postures, when already known (the robustness evaluation asks at the same postures again and
+        again); the same numbers either way.
 
         Returns
         -------
@@ -497,7 +512,9 @@ class Body:
         pressed : ndarray, shape (T,)
             The hip extension moment the leg's weight and the device apply (TABLE III hip of g + device).
         """
-        g = np.atleast_2d(gravity_torques(self.subject.model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg))
+        if gravity_Nm is None:
+            gravity_Nm = gravity_torques(self.subject.model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+        g = np.atleast_2d(gravity_Nm)
         dev = np.asarray(device_torques_Nm, float)
         if dev.shape != g.shape:
             raise IsotonicError(f"device torques must have shape {g.shape} (one hip/knee/ankle row per sample, TABLE III signs), got {dev.shape}")
@@ -601,6 +618,57 @@ class Body:
             res[:, 0] = np.maximum(res[:, 0], 0.0)
         moments = np.einsum("tji,ti->tj", A, forces)
         return forces, x, feas, moments, res[:, [0, 3, 4]]
+
+    def _fixed_problem(self, geo: Geometry, cap: np.ndarray) -> "_FixedProblem":
+        """What :meth:`recruitment_problem` builds that does not depend on the demand (no
+        co-contraction): the moments per activation, checked once, and the passive moments, for
+        :meth:`_recruit_fixed` to solve any number of demands at the same postures and capacity."""
+        from subjects.recruitment import prepare_moments
+
+        A = np.ascontiguousarray(geo.moment_arms_m)
+        T, k, n = A.shape
+        M = np.empty((T, k, n))
+        passive = np.empty((T, k))
+        F_act = cap * geo.max_active_force_N
+        _assemble(A, np.ascontiguousarray(F_act), np.ascontiguousarray(geo.passive_force_N), np.array(_SOLVER_ROWS, np.int64), M, passive)
+        return _FixedProblem(geo=geo, F_act=F_act, moments=prepare_moments(M), passive_moments=passive)
+
+    def _solve_fixed(self, fixed: "_FixedProblem", demand: np.ndarray):
+        b = self.active_demand(demand, fixed.passive_moments)[:, list(_SOLVER_ROWS)]
+        return solve_recruitment(fixed.moments, b, None, inequality=self.support == "contact"), b
+
+    def _recruit_fixed(self, fixed: "_FixedProblem", demand: np.ndarray):
+        """:meth:`_recruit` ``(geo, demand, cap, None)`` (no co-contraction) of a
+        :meth:`_fixed_problem`, bit for bit."""
+        geo = fixed.geo
+        rec, b = self._solve_fixed(fixed, demand)
+        x = rec.activation
+        forces = x * fixed.F_act + geo.passive_force_N
+        res = np.empty_like(b)
+        res[:, list(_SOLVER_ROWS)] = rec.residual  # back to COORDINATES order
+        if self.support == "contact":
+            res[:, 0] = np.maximum(res[:, 0], 0.0)
+        moments = np.einsum("tji,ti->tj", geo.moment_arms_m, forces)
+        return forces, x, rec.feasible, moments, res[:, [0, 3, 4]]
+
+    def _quasi_static_drive(self, fixed: "_FixedProblem", demand: np.ndarray, fs_hz: float):
+        """Of :meth:`_response` after :meth:`_recruit_fixed`, only ``rf_force_N``, ``feasible``,
+        ``target_excitation`` and ``crosstalk_excitation`` (what an iteration on the EMG reads),
+        bit for bit: the same element-wise operations on only the muscles' columns they need."""
+        cfg = self.config
+        rec, _ = self._solve_fixed(fixed, demand)
+        x, F_act, passive = rec.activation, fixed.F_act, fixed.geo.passive_force_N
+        rf, tgt = self.index(self._rf), self.index(self.target_muscle)
+        vi = [self.index(m) for m in self._vasti]
+        rf_force = x[:, rf] * F_act[:, rf] + passive[:, rf]
+        weights = x[:, vi] * F_act[:, vi] + passive[:, vi]
+        act_vi = x[:, vi]
+        wsum = weights.sum(axis=1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            xt = np.where(wsum > 0, (act_vi * weights).sum(axis=1) / wsum, act_vi.mean(axis=1))
+        drive = excitation_from_activation(np.stack([x[:, tgt], xt], axis=1), fs_hz, cfg.activation_time_constant_s,
+                                           cfg.deactivation_time_constant_s)
+        return rf_force, np.asarray(rec.feasible, bool), drive[:, 0], drive[:, 1]
 
     def recruitment_problem(self, geo: Geometry, demand: np.ndarray, cap: np.ndarray, factor, load: np.ndarray | None = None):
         """The static optimisation this body solves: ``M`` (T, 5, n), ``b`` (T, 5) in solver row order

@@ -33,7 +33,7 @@ the batched solver is checked and benchmarked against.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -327,13 +327,39 @@ def _row_abs_max(a: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class PreparedMoments:
+    """Moments per activation ``M`` (N, k, n) checked once (contiguous, finite, which rows are zero
+    for every sample), for :func:`solve_recruitment` to solve many demands with (the robustness
+    evaluation's repetitions): the results are those of passing ``M`` itself, bit for bit."""
+
+    M: np.ndarray
+    #: (k,) bool: rows of M that are zero for every sample.
+    zero_rows: np.ndarray
+    #: ``np.take(M, keep, axis=1)`` per kept-rows tuple (filled on use).
+    kept: dict = field(default_factory=dict, compare=False, repr=False)
+
+
+def prepare_moments(moment_per_activation) -> PreparedMoments:
+    """``M`` (N, k, n) checked once for :func:`solve_recruitment` (see :class:`PreparedMoments`)."""
+    M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
+    if M.ndim != 3:
+        raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
+    if not math.isfinite(float(M.sum())) and not np.isfinite(M).all():
+        raise IsotonicError("moments per activation and demands must be finite")
+    N, k, n = M.shape
+    zero = np.array([not M[:, j, :].any() for j in range(k)], bool) if N else np.zeros(k, bool)
+    return PreparedMoments(M, zero)
+
+
 def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, inequality: bool = False) -> Recruitment:
     """Minimum-sum-of-squared-activation recruitment for N samples.
 
     Parameters
     ----------
-    moment_per_activation : array_like, shape (N, k, n)
-        ``M``: moment about each joint row per unit activation of each muscle (N m).
+    moment_per_activation : array_like, shape (N, k, n), or PreparedMoments
+        ``M``: moment about each joint row per unit activation of each muscle (N m); prepared once
+        (:func:`prepare_moments`) when many demands share it.
     demand : array_like, shape (N, k)
         ``b``: what the activations must produce (N m). With ``inequality`` the last row is
         ``m x <= h`` instead of an equality.
@@ -345,16 +371,24 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
     -------
     Recruitment
     """
-    M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
-    if M.ndim != 3:
-        raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
+    prepared = moment_per_activation if isinstance(moment_per_activation, PreparedMoments) else None
+    if prepared is not None:
+        M = prepared.M
+    else:
+        M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
+        if M.ndim != 3:
+            raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
     N, k, n = M.shape
     b = np.ascontiguousarray(np.broadcast_to(np.asarray(demand, float), (N, k)))
     lo = _bounds(lower, 0.0, N, n)
     hi = _bounds(upper, 1.0, N, n)
     # A finite sum means every term is finite (an inf or NaN cannot cancel); only an infinite or
-    # NaN sum needs the element-wise look.
-    if not (math.isfinite(float(M.sum())) and math.isfinite(float(b.sum()))) and not (np.isfinite(M).all() and np.isfinite(b).all()):
+    # NaN sum needs the element-wise look. (A prepared M was checked when it was prepared.)
+    if prepared is None:
+        finite = (math.isfinite(float(M.sum())) and math.isfinite(float(b.sum()))) or (np.isfinite(M).all() and np.isfinite(b).all())
+    else:
+        finite = math.isfinite(float(b.sum())) or bool(np.isfinite(b).all())
+    if not finite:
         raise IsotonicError("moments per activation and demands must be finite")
     if (lower is not None or upper is not None) and np.any(lo > hi):
         raise IsotonicError("every activation lower bound must not exceed its upper bound")
@@ -370,11 +404,22 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
         # Equality rows that are zero everywhere (a body without those degrees of freedom) are
         # left out: their multipliers stay exactly 0 and every other number comes out the same,
         # bit for bit, with fewer rows to carry.
-        zero = _zero_rows(M, b, k_eq)
+        if prepared is None:
+            zero = _zero_rows(M, b, k_eq)
+        else:
+            zero = prepared.zero_rows & (np.arange(k) < k_eq)
+            for j in np.flatnonzero(zero):
+                zero[j] = not b[:, j].any()
         if zero.any():
             keep = np.flatnonzero(~zero)
+            if prepared is None:
+                M_kept = np.take(M, keep, axis=1)
+            else:
+                M_kept = prepared.kept.get(tuple(keep))
+                if M_kept is None:
+                    M_kept = prepared.kept.setdefault(tuple(keep), np.take(M, keep, axis=1))
             lam_kept = np.empty((N, keep.size))
-            iters = int(_solve_batch(np.take(M, keep, axis=1), np.take(b, keep, axis=1), lo, hi, k_eq - int(zero.sum()),
+            iters = int(_solve_batch(M_kept, np.take(b, keep, axis=1), lo, hi, k_eq - int(zero.sum()),
                                      bool(inequality), x, lam_kept, ok, active, int(zero.sum())))
             lam[:, keep] = lam_kept
         else:
