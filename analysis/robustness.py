@@ -265,6 +265,16 @@ def _rmsd(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
 
 
+def _rmsd_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_rmsd` and ``np.mean`` of every row (last axis) of ``x`` (..., M) at once, bit for bit:
+    numpy sums each row along the last axis as it sums that row alone, when the rows' samples are
+    adjacent in memory (C order, or a reversed view of it; tests/analysis/test_robustness.py)."""
+    if x.ndim and abs(x.strides[-1]) != x.itemsize:
+        x = np.ascontiguousarray(x)
+    mean = np.mean(x, axis=-1)
+    return np.sqrt(np.mean((x - mean[..., None]) ** 2, axis=-1)), mean
+
+
 def noise_free_envelope(subject, target_excitation, crosstalk_excitation) -> np.ndarray:
     """The envelope the session's electrode model (:func:`subjects.emg.synthesize_emg`) gives
     without noise, up to its gain: ``sqrt(e(u_t)^2 + (x e(u_x))^2)``, the RMS of the target's carrier
@@ -481,10 +491,12 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
                     rows_of = [v * A + a for v in range(len(ADAPT_VARIANTS)) for a in kept]
                     first = _take_profiles(resp, [2 * P + r for r in rows_of], grid.size)
                     variants = _iterate_adaptive(qs, subject, adaptive.subset(kept), inp.adapt_settings, sweep, first)
+            rmsd_rf, mean_rf = _rmsd_rows(rf)
+            by_rep_of = {name: _rmsd_rows(rf_reps)[0] for name, (rf_reps, _) in variants.items()}
             for i, (f5d, _, _) in enumerate(profiles):
                 plan_rf, ct_rf = rf[2 * i], rf[2 * i + 1]
-                r_plan, r_ct = _rmsd(plan_rf), _rmsd(ct_rf)
-                reducible = r_ct > _FLAT_N + _FLAT_FRACTION * abs(np.mean(ct_rf))
+                r_plan, r_ct = float(rmsd_rf[2 * i]), float(rmsd_rf[2 * i + 1])
+                reducible = r_ct > _FLAT_N + _FLAT_FRACTION * abs(mean_rf[2 * i + 1])
                 row = {
                     "subject": inp.subject, "body": body_name, "support": rule, "f5d_N": f5d, "knee_deg": grid,
                     "plan_rf_N": plan_rf, "constant_rf_N": ct_rf, "rmsd_plan_N": r_plan, "rmsd_constant_N": r_ct,
@@ -499,7 +511,7 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
                     if i not in adapt_idx or adapt_idx.index(i) not in kept:
                         continue
                     a = kept.index(adapt_idx.index(i))
-                    by_rep = [_rmsd(c) for c in rf_reps[:, a]]
+                    by_rep = by_rep_of[name][:, a].tolist()
                     last = float(np.mean(by_rep[-LAST_REPS:]))
                     row.update({f"{name}_rf_N": rf_reps[-1, a], f"rmsd_{name}_by_rep_N": by_rep, f"rmsd_{name}_N": last,
                                 f"{name}_reduction": (1.0 - last / r_ct) if reducible else None, f"{name}_feasible": bool(ok[a])})
