@@ -200,7 +200,14 @@ class _QuasiStatic:
         # _EQUILIBRIUM_STRIDE samples and interpolates (sized for 200 Hz movement: < 9 deg apart); on a
         # 0.5 deg grid that would be 20 deg apart, so read it on a grid _REFINE times finer and keep
         # every _REFINE-th row.
-        fine = np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]]) if M > 1 else knee
+        if M > 1 and np.all((knee[1:] - knee[:-1]) / _REFINE != 0.0):
+            # np.linspace of every interval at once: each interval the same numbers as alone (numpy
+            # treats a zero step differently, and for the whole array at once: then one at a time).
+            fine = np.concatenate([np.linspace(knee[:-1], knee[1:], _REFINE, endpoint=False, axis=1).ravel(), knee[-1:]])
+        elif M > 1:
+            fine = np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]])
+        else:
+            fine = knee
         geo = self.body.geometry(np.full(fine.size, self.hip), fine, np.full(fine.size, self.ankle))
         keep = np.arange(0, fine.size, _REFINE)
         return type(geo)(moment_arms_m=geo.moment_arms_m[keep], max_active_force_N=geo.max_active_force_N[keep],
@@ -221,7 +228,9 @@ class _QuasiStatic:
             from subjects.leg import gravity_torques
 
             gravity = gravity_torques(self.body.subject.model, hip_all, knee_all, ankle_all)
-            fixed = self.body._fixed_problem(tiled, np.ones((P * M, len(self.body.muscles))))
+            if "fixed" not in cache:
+                cache["fixed"] = self.body._fixed_problem(geo, np.ones((M, len(self.body.muscles))))
+            fixed = cache["fixed"].tiled(P, tiled)
             cache[P] = (tiled, hip_all, knee_all, ankle_all, tile(self.per_N), gravity, fixed)
         return cache[P]
 
@@ -463,9 +472,12 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
     from analysis.adaptive import LAST_REPS
 
     for body_name in bodies:
-        first_qs = None
+        first_qs, first_body = None, None
         for rule in supports:
-            body = make_body(subject, body_name, support=rule, planner_support=planner_support, fatigue=False)
+            if first_body is None:
+                body = first_body = make_body(subject, body_name, support=rule, planner_support=planner_support, fatigue=False)
+            else:
+                body = first_body.with_support(rule)
             qs = _QuasiStatic(body, knee_sweep, per_N, inp.seated_hip_flexion_deg, inp.ankle_dorsiflexion_deg, first_qs)
             first_qs = first_qs or qs
             # Every profile of this body and rule in one batched solve (2 per f5d: plan, constant

@@ -48,6 +48,7 @@ the target muscle and the vasti's crosstalk follow ``u``, the force follows ``a`
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -400,6 +401,15 @@ class _FixedProblem:
     moments: Any  # subjects.recruitment.PreparedMoments, solver row order
     passive_moments: np.ndarray  # (T, 5), COORDINATES order
 
+    def tiled(self, P: int, geo: Geometry) -> "_FixedProblem":
+        """The same problem for the T postures repeated P times (``geo``: this one's geometry so
+        tiled): every entry is per posture, so the copies are the numbers building it again gives."""
+        from subjects.recruitment import PreparedMoments
+
+        tile = lambda a: np.tile(a, (P,) + (1,) * (a.ndim - 1))  # noqa: E731
+        return _FixedProblem(geo=geo, F_act=tile(self.F_act), moments=PreparedMoments(tile(self.moments.M), self.moments.zero_rows.copy()),
+                             passive_moments=tile(self.passive_moments))
+
 
 # ----------------------------------------------------------------------------------------------
 # The bodies
@@ -437,6 +447,15 @@ class Body:
             if m not in self.muscles:
                 raise IsotonicError(f"the {self.name} body has no muscle {m!r}; its muscles are {', '.join(self.muscles)}")
         self._fatigue_params = self._compartment_fatigue_parameters()
+
+    def with_support(self, support: str) -> "Body":
+        """This body (the same subject, muscles, strengths and settings) on another support rule,
+        without building it again (the robustness evaluation seats each body three ways)."""
+        if support not in SUPPORT_RULES:
+            raise IsotonicError(f"unknown support rule {support!r}; use one of {', '.join(SUPPORT_RULES)}")
+        other = copy.copy(self)
+        other.support = support
+        return other
 
     # --- to be provided by each body
     muscles: tuple[str, ...] = ()
