@@ -220,7 +220,9 @@ class _QuasiStatic:
         if P not in cache:
             geo, M = self.geo, self.knee.size
             tile = lambda a: np.tile(a, (P,) + (1,) * (a.ndim - 1))  # noqa: E731
-            tiled = type(geo)(moment_arms_m=tile(geo.moment_arms_m), max_active_force_N=tile(geo.max_active_force_N),
+            # (The moment arms are tiled only for a full response, _full_geometry: the adaptive
+            # repetitions' batches never read them.)
+            tiled = type(geo)(moment_arms_m=None, max_active_force_N=tile(geo.max_active_force_N),
                               passive_force_N=tile(geo.passive_force_N), clipped_samples=geo.clipped_samples * P)
             hip_all, knee_all, ankle_all = np.tile(np.full(M, self.hip), P), np.tile(self.knee, P), np.tile(np.full(M, self.ankle), P)
             # The leg's weight at these postures and the recruitment's moments per activation (fresh
@@ -248,7 +250,10 @@ class _QuasiStatic:
         if drive_only:
             return _Drive(*body._quasi_static_drive(fixed, demand, 1e-3))
         T = P * M
-        forces, activation, feasible, moments, residual = body._recruit_fixed(fixed, demand)
+        if ("full", P) not in self._tiles:
+            full = dataclasses.replace(geo, moment_arms_m=np.tile(self.geo.moment_arms_m, (P, 1, 1)))
+            self._tiles[("full", P)] = dataclasses.replace(fixed, geo=full)
+        forces, activation, feasible, moments, residual = body._recruit_fixed(self._tiles[("full", P)], demand)
         return body._response(forces, activation, feasible, moments, residual, demand, pressed, np.ones((T, 6)), 1e-3, geo.clipped_samples)
 
 

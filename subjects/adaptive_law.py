@@ -180,6 +180,25 @@ def update_profile(
     return AdaptUpdate(new, new - F, err)
 
 
+# The Q-filter's smoothed weights of the last call: the robustness evaluation's repetitions pass the
+# same bins (valid EMG where the planner's sensitivity responds) again and again.
+_LAST_WEIGHT: tuple = ()
+
+
+def _filtered_weight(weight: np.ndarray, sigma_bins: float) -> np.ndarray:
+    """``gaussian_filter1d(weight, sigma_bins, axis=-1, mode="nearest")``, reused while the weights
+    and sigma are those of the previous call (read only)."""
+    global _LAST_WEIGHT
+    key = (weight.shape, float(sigma_bins), weight.tobytes())
+    last = _LAST_WEIGHT
+    if last and last[0] == key:
+        return last[1]
+    den = gaussian_filter1d(weight, sigma_bins, axis=-1, mode="nearest")
+    den.flags.writeable = False
+    _LAST_WEIGHT = (key, den)
+    return den
+
+
 def update_profiles(
     actuator_force_N: np.ndarray,
     binned_emg: np.ndarray,
@@ -233,7 +252,9 @@ def update_profiles(
     frac = n_valid / G
     e_mean = np.empty(R)
     full = n_valid == G
-    if full.any():
+    if full.all() and E.flags.c_contiguous:
+        e_mean[:] = E.mean(axis=1)  # the rows E[full] would copy, in the same layout: the same sums
+    elif full.any():
         e_mean[full] = E[full].mean(axis=1)
     for r in np.flatnonzero(~full):
         # The single-profile law's mean over the valid bins (same summation, same bits).
@@ -251,7 +272,7 @@ def update_profiles(
     sigma_bins = settings.smoothing_deg / step_deg
     weight = (valid & responds).astype(float)
     num = gaussian_filter1d(raw, sigma_bins, axis=-1, mode="nearest")
-    den = gaussian_filter1d(weight, sigma_bins, axis=-1, mode="nearest")
+    den = _filtered_weight(weight, sigma_bins)
     with np.errstate(divide="ignore", invalid="ignore"):
         smooth = np.where(den > 0.25, num / den, 0.0)
     step = np.clip(smooth, -settings.max_step_N, settings.max_step_N)

@@ -190,6 +190,22 @@ def excitation_from_activation(activation, fs_hz: float, tau_activation_s: float
     return np.clip(a + tau * da, 0.0, 1.0)
 
 
+def _excitation_of_column(activation: np.ndarray, fs_hz: float, tau_activation_s: float, tau_deactivation_s: float) -> np.ndarray:
+    """:func:`excitation_from_activation` of one history (T,), the same numbers: ``np.gradient``'s
+    central differences inside and one-sided at the ends, written out (its per-call set-up costs
+    more than the arithmetic at a few hundred samples)."""
+    a = activation
+    if a.shape[0] < 2:
+        return np.clip(a.copy(), 0.0, 1.0)
+    dx = 1.0 / fs_hz
+    da = np.empty_like(a)
+    da[1:-1] = (a[2:] - a[:-2]) / (2.0 * dx)
+    da[0] = (a[1] - a[0]) / dx
+    da[-1] = (a[-1] - a[-2]) / dx
+    tau = np.where(da > 0.0, tau_activation_s, tau_deactivation_s)
+    return np.clip(a + tau * da, 0.0, 1.0)
+
+
 def activation_from_excitation(excitation, fs_hz: float, tau_activation_s: float, tau_deactivation_s: float, a0: float = 0.0) -> np.ndarray:
     """Integrate ``da/dt = (u - a) / tau(u > a)`` (exact exponential step per sample), shape (T,)."""
     u = np.asarray(excitation, float)
@@ -685,9 +701,9 @@ class Body:
         wsum = weights.sum(axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             xt = np.where(wsum > 0, (act_vi * weights).sum(axis=1) / wsum, act_vi.mean(axis=1))
-        drive = excitation_from_activation(np.stack([x[:, tgt], xt], axis=1), fs_hz, cfg.activation_time_constant_s,
-                                           cfg.deactivation_time_constant_s)
-        return rf_force, np.asarray(rec.feasible, bool), drive[:, 0], drive[:, 1]
+        ta, td = cfg.activation_time_constant_s, cfg.deactivation_time_constant_s
+        return (rf_force, np.asarray(rec.feasible, bool), _excitation_of_column(x[:, tgt], fs_hz, ta, td),
+                _excitation_of_column(xt, fs_hz, ta, td))
 
     def recruitment_problem(self, geo: Geometry, demand: np.ndarray, cap: np.ndarray, factor, load: np.ndarray | None = None):
         """The static optimisation this body solves: ``M`` (T, 5, n), ``b`` (T, 5) in solver row order
