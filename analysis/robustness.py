@@ -174,6 +174,19 @@ def evaluate_force_profile(body, knee_flexion_deg, actuator_force_N, device_torq
     return _QuasiStatic(body, knee_flexion_deg, device_torque_per_N, hip_flexion_deg, ankle_dorsiflexion_deg)(actuator_force_N)
 
 
+def _fine_grid(knee: np.ndarray) -> np.ndarray:
+    """``knee`` (M,) with each interval split into :data:`_REFINE` (``np.linspace`` of each interval,
+    endpoint excluded, then the last angle), shape ((M - 1) * _REFINE + 1,)."""
+    M = knee.size
+    if M > 1 and np.all((knee[1:] - knee[:-1]) / _REFINE != 0.0):
+        # Every interval in one linspace: each interval the same numbers as alone (numpy treats a
+        # zero step differently, and then for the whole array at once: those go one at a time).
+        return np.concatenate([np.linspace(knee[:-1], knee[1:], _REFINE, endpoint=False, axis=1).ravel(), knee[-1:]])
+    if M > 1:
+        return np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]])
+    return knee
+
+
 class _QuasiStatic:
     """:func:`evaluate_force_profile` for one body, sweep and posture: the muscles' geometry once,
     then any number of force profiles (the adaptive iteration solves ten in a row)."""
@@ -195,19 +208,12 @@ class _QuasiStatic:
             self.geo, self._tiles = shared.geo, shared._tiles
 
     def _geometry(self):
-        knee, M = self.knee, self.knee.size
+        knee = self.knee
         # Isometric at every angle. The body solves its passive fibre equilibrium every
         # _EQUILIBRIUM_STRIDE samples and interpolates (sized for 200 Hz movement: < 9 deg apart); on a
         # 0.5 deg grid that would be 20 deg apart, so read it on a grid _REFINE times finer and keep
         # every _REFINE-th row.
-        if M > 1 and np.all((knee[1:] - knee[:-1]) / _REFINE != 0.0):
-            # np.linspace of every interval at once: each interval the same numbers as alone (numpy
-            # treats a zero step differently, and for the whole array at once: then one at a time).
-            fine = np.concatenate([np.linspace(knee[:-1], knee[1:], _REFINE, endpoint=False, axis=1).ravel(), knee[-1:]])
-        elif M > 1:
-            fine = np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]])
-        else:
-            fine = knee
+        fine = _fine_grid(knee)
         geo = self.body.geometry(np.full(fine.size, self.hip), fine, np.full(fine.size, self.ankle))
         keep = np.arange(0, fine.size, _REFINE)
         return type(geo)(moment_arms_m=geo.moment_arms_m[keep], max_active_force_N=geo.max_active_force_N[keep],
