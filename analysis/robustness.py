@@ -365,46 +365,87 @@ def _iterate_adaptive(qs: "_QuasiStatic", subject, sets: "_AdaptiveSets", record
     repetitions of the update law against the quasi-static response, every variant and set solved
     in one batch per repetition. Returns, per variant, the true RF force of each repetition
     (``(R, P, M)``, ascending knee) and whether every repetition was feasible (``(P,)``)."""
+    return _iterate_adaptive_rules([(qs, sets, first_response)], subject, recorded_settings, sweep)[0]
+
+
+def _iterate_adaptive_rules(items: Sequence[tuple], subject, recorded_settings, sweep: np.ndarray) -> list[dict]:
+    """:func:`_iterate_adaptive` of several seat rules of one body (``items``: ``(qs, sets,
+    first_response)`` each), repetition by repetition side by side: each rule's own batched solve,
+    and one update of the law for every rule's rows (the law is row by row: each row gets what its
+    rule's batch alone gives). A rule whose profiles all stay in the dead band stops on its own."""
     from subjects.adaptive_law import update_profiles
 
-    P, M = sets.start.shape
     V = len(ADAPT_VARIANTS)
     settings = [_adapt_settings(recorded_settings, model) for _, model, _ in ADAPT_VARIANTS]
     # The variants' settings differ only in the EMG model, which the caller applies to the EMG (the
     # law itself does not read it): one batched update for every variant and set.
     law = settings[0]
     assert all(dataclasses.replace(s, emg_model=law.emg_model) == law for s in settings)
-    F = np.tile(sets.start, (V, 1))  # (V*P, M): variant after variant
-    desired, sensitivity = np.tile(sets.desired, (V, 1)), np.tile(sets.sensitivity, (V, 1))
-    lo = np.tile(np.stack([np.broadcast_to(np.asarray(lim[0], float), (M,)) for lim in sets.limits]), (V, 1))
-    hi = np.tile(np.stack([np.broadcast_to(np.asarray(lim[1], float), (M,)) for lim in sets.limits]), (V, 1))
-    with_crosstalk = np.repeat([crosstalk for _, _, crosstalk in ADAPT_VARIANTS], P)[:, None]
-    hill_rows = np.repeat([model == "hill" for _, model, _ in ADAPT_VARIANTS], P)
-    rf_reps, feasible = [], np.ones(V * P, bool)
-    resp = first_response
+    states = []
+    for qs, sets, first in items:
+        P, M = sets.start.shape
+        st = {
+            "qs": qs, "sets": sets, "P": P, "M": M, "resp": first, "rf_reps": [], "feasible": np.ones(V * P, bool), "done": False,
+            "F": np.tile(sets.start, (V, 1)),  # (V*P, M): variant after variant
+            "desired": np.tile(sets.desired, (V, 1)), "sensitivity": np.tile(sets.sensitivity, (V, 1)),
+            "lo": np.tile(np.stack([np.broadcast_to(np.asarray(lim[0], float), (M,)) for lim in sets.limits]), (V, 1)),
+            "hi": np.tile(np.stack([np.broadcast_to(np.asarray(lim[1], float), (M,)) for lim in sets.limits]), (V, 1)),
+            "with_crosstalk": np.repeat([crosstalk for _, _, crosstalk in ADAPT_VARIANTS], P)[:, None],
+            "hill_rows": np.repeat([model == "hill" for _, model, _ in ADAPT_VARIANTS], P),
+        }
+        states.append(st)
+    grid = items[0][1].grid if items else None
+    stacked: dict = {}  # the law's fixed inputs of the rules still iterating, stacked once per such set
     for k in range(ADAPT_REPS):
-        if resp is None:
-            resp = qs(F[:, sweep], drive_only=True)
-        rf = resp.rf_force_N.reshape(V * P, M)[:, ::-1]
-        feasible &= resp.feasible.reshape(V * P, M).all(axis=1)
-        rf_reps.append(rf)
+        active = [st for st in states if not st["done"]]
+        if not active:
+            break
+        emgs = []
+        for st in active:
+            VP, M = V * st["P"], st["M"]
+            resp = st["resp"]
+            if resp is None:
+                resp = st["qs"](st["F"][:, sweep], drive_only=True)
+            rf = resp.rf_force_N.reshape(VP, M)[:, ::-1]
+            st["feasible"] &= resp.feasible.reshape(VP, M).all(axis=1)
+            st["rf_reps"].append(rf)
+            st["rf"] = rf
+            if k == ADAPT_REPS - 1:
+                st["done"] = True
+                continue
+            target = resp.target_excitation.reshape(VP, M)[:, ::-1]
+            xt = resp.crosstalk_excitation.reshape(VP, M)[:, ::-1]
+            # Element-wise, so the batch gives each row what the row alone gives (the RF-only
+            # variant's EMG has no crosstalk).
+            emg = noise_free_envelope(subject, target, np.where(st["with_crosstalk"], xt, 0.0))
+            emg[st["hill_rows"]] = emg[st["hill_rows"]] * st["sets"].hill
+            emgs.append(emg)
         if k == ADAPT_REPS - 1:
             break
-        target = resp.target_excitation.reshape(V * P, M)[:, ::-1]
-        xt = resp.crosstalk_excitation.reshape(V * P, M)[:, ::-1]
-        before = F
-        # Element-wise, so the batch gives each row what the row alone gives (the RF-only
-        # variant's EMG has no crosstalk).
-        emg = noise_free_envelope(subject, target, np.where(with_crosstalk, xt, 0.0))
-        emg[hill_rows] = emg[hill_rows] * sets.hill
-        F = update_profiles(F, emg, desired, sensitivity, sets.grid, force_limits_low_N=lo, force_limits_high_N=hi, settings=law)
-        if np.array_equal(F, before):
-            # Every profile is within the dead band: the response and the update repeat exactly.
-            rf_reps.extend([rf] * (ADAPT_REPS - 1 - k))
-            break
-        resp = None
-    rf_all = np.stack(rf_reps)  # (R, V*P, M)
-    return {name: (rf_all[:, v * P:(v + 1) * P], feasible[v * P:(v + 1) * P]) for v, (name, _, _) in enumerate(ADAPT_VARIANTS)}
+        key = tuple(id(st) for st in active)
+        if key not in stacked:
+            stacked[key] = {name: np.concatenate([st[name] for st in active]) for name in ("desired", "sensitivity", "lo", "hi")}
+        fixed = stacked[key]
+        before = [st["F"] for st in active]
+        F_all = update_profiles(np.concatenate(before), np.concatenate(emgs), fixed["desired"], fixed["sensitivity"], grid,
+                                force_limits_low_N=fixed["lo"], force_limits_high_N=fixed["hi"], settings=law)
+        row = 0
+        for st, old in zip(active, before):
+            F = F_all[row:row + old.shape[0]]
+            row += old.shape[0]
+            if np.array_equal(F, old):
+                # Every profile is within the dead band: the response and the update repeat exactly.
+                st["rf_reps"].extend([st["rf"]] * (ADAPT_REPS - 1 - k))
+                st["done"] = True
+                continue
+            st["F"], st["resp"] = F, None
+    out = []
+    for st in states:
+        P = st["P"]
+        rf_all = np.stack(st["rf_reps"])  # (R, V*P, M)
+        feasible = st["feasible"]
+        out.append({name: (rf_all[:, v * P:(v + 1) * P], feasible[v * P:(v + 1) * P]) for v, (name, _, _) in enumerate(ADAPT_VARIANTS)})
+    return out
 
 
 def _planned_sets(plan: Mapping[str, Any]) -> list[Mapping[str, Any]]:
@@ -483,7 +524,7 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
     from analysis.adaptive import LAST_REPS
 
     for body_name in bodies:
-        first_qs, first_body = None, None
+        first_qs, first_body, seated = None, None, []
         for rule in supports:
             if first_body is None:
                 body = first_body = make_body(subject, body_name, support=rule, planner_support=planner_support, fatigue=False)
@@ -504,7 +545,7 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
             # what a law that takes the EMG for the force cannot see.
             cap = qs.geo.max_active_force_N[:, body.index(body._rf)]  # sweep order: flexed -> extended
             capacity_ratio = float(cap[-1] / cap[0]) if cap[0] > 0 else None
-            variants, kept = {}, []
+            kept, first = [], None
             if adaptive is not None:
                 # Where the body cannot meet the plan's demand the forces are only the closest
                 # achievable: learning from them means nothing, and such solves are the slow ones.
@@ -513,7 +554,14 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
                 if kept:
                     rows_of = [v * A + a for v in range(len(ADAPT_VARIANTS)) for a in kept]
                     first = _take_profiles(resp, [2 * P + r for r in rows_of], grid.size)
-                    variants = _iterate_adaptive(qs, subject, adaptive.subset(kept), inp.adapt_settings, sweep, first)
+            seated.append((rule, qs, rf, feas, capacity_ratio, kept, first))
+        # The adaptive iteration of every rule of this body, repetition by repetition side by side.
+        iterated = [s for s in seated if s[5]]
+        results = _iterate_adaptive_rules([(s[1], adaptive.subset(s[5]), s[6]) for s in iterated], subject, inp.adapt_settings,
+                                          sweep) if iterated else []
+        variants_of = {s[0]: v for s, v in zip(iterated, results)}
+        for rule, qs, rf, feas, capacity_ratio, kept, _ in seated:
+            variants = variants_of.get(rule, {})
             rmsd_rf, mean_rf = _rmsd_rows(rf)
             by_rep_of = {name: _rmsd_rows(rf_reps)[0] for name, (rf_reps, _) in variants.items()}
             for i, (f5d, _, _) in enumerate(profiles):
