@@ -328,38 +328,42 @@ def _gather_le(data: np.ndarray, at: np.ndarray, nbytes: int) -> np.ndarray:
     """The little-endian unsigned integers of ``nbytes`` bytes at offsets ``at`` of ``data`` (each
     within it): rows of a sliding window over the bytes, so the index is one entry per value."""
     window = np.lib.stride_tricks.as_strided(data, shape=(data.size - nbytes + 1, nbytes), strides=(data.strides[0], data.strides[0]), writeable=False)
-    return np.ascontiguousarray(window[at]).view({1: "u1", 2: "<u2", 8: "<u8"}[nbytes]).ravel().astype(np.int64)
+    return np.ascontiguousarray(window[at]).view({1: "u1", 2: "<u2", 4: "<u4", 8: "<u8"}[nbytes]).ravel().astype(np.int64)
 
 
 def _index_messages(whole: memoryview, indexes: list, bounds: list[int], data: np.ndarray):
     """Every message record of the decompressed chunks found through the chunks' MessageIndex
-    records (the file's own index of them, one numpy view per channel and chunk) instead of a walk
-    over the records: (record start, record size, channel id, log time), each (N,), in file order.
+    records (the file's own index of them, read with numpy for all chunks at once) instead of a
+    walk over the records: (record start, record size, channel id, log time), each (N,), in file
+    order.
 
     None when the index does not account for the chunks exactly (a chunk holding other records
     than messages, an entry that does not point at a message record of its channel and log time,
     records that do not tile the chunks): the walk then finds the records.
     """
-    lts, offs, cids, counts = [], [], [], []
-    for c, ci in enumerate(indexes):
-        base = bounds[c]
-        for at in sorted(ci.message_index_offsets.values()):
-            if at + 15 > len(whole) or whole[at] != 0x07:
-                return None
-            _, length, cid, nbytes = _INDEX_HEAD.unpack_from(whole, at)
-            if nbytes % 16 or length != 6 + nbytes or at + 15 + nbytes > len(whole):
-                return None
-            entries = np.frombuffer(whole, dtype="<u8", count=nbytes // 8, offset=at + 15).reshape(-1, 2)
-            lts.append(entries[:, 0])
-            offs.append(entries[:, 1].astype(np.int64) + base)
-            cids.append(cid)
-            counts.append(len(entries))
     total = bounds[-1]
-    if not offs:
+    at = np.fromiter((v for ci in indexes for v in ci.message_index_offsets.values()), dtype=np.int64)
+    if not at.size:
         return None if total else (np.zeros(0, dtype=np.int64),) * 4
-    starts = np.concatenate(offs)
-    times = np.concatenate(lts).astype(np.int64)
-    channel = np.repeat(np.array(cids, dtype=np.int64), counts)
+    per_chunk = np.fromiter((len(ci.message_index_offsets) for ci in indexes), dtype=np.int64, count=len(indexes))
+    base = np.repeat(np.asarray(bounds[:-1], dtype=np.int64), per_chunk)  # each index's chunk's place in `data`
+    file = np.frombuffer(whole, dtype=np.uint8)
+    # MessageIndex: opcode 0x07, record length (u64), channel id (u16), entries' byte length (u32),
+    # then (log time u64, offset u64) entries.
+    if int(at.min()) < 0 or int(at.max()) + 15 > file.size or not bool(np.all(file[at] == 0x07)):
+        return None
+    length = _gather_le(file, at + 1, 8)
+    cid = _gather_le(file, at + 9, 2)
+    nbytes = _gather_le(file, at + 11, 4)
+    if bool(np.any(nbytes % 16)) or not bool(np.all(length == 6 + nbytes)) or int((at + 15 + nbytes).max()) > file.size:
+        return None
+    counts = nbytes // 16
+    # The entries of every index joined (a slice each: cheaper than gathering them value by value).
+    begin = at + 15
+    entries = np.frombuffer(b"".join([whole[a:b] for a, b in zip(begin.tolist(), (begin + nbytes).tolist())]), dtype="<u8").reshape(-1, 2)
+    times = entries[:, 0].astype(np.int64)
+    starts = entries[:, 1].astype(np.int64) + np.repeat(base, counts)
+    channel = np.repeat(cid, counts)
     if starts.size > 1 and not bool(np.all(starts[1:] > starts[:-1])):
         order = np.argsort(starts, kind="stable")
         starts, times, channel = starts[order], times[order], channel[order]
