@@ -18,13 +18,18 @@ Figures after Henderson & Ueda (2014):
 - `fig13_set_means`: cohort mean ± SD normalised EMG per set vs f5d, linear fit, stars (p < 0.05).
 - `fig_subject_overview`: small multiples, each subject's set means vs f5d.
 - `fig_ground_truth`: true RF force vs f5d, and normalised EMG vs true force (simulated cohorts).
+
+`render` builds and saves a report's figures side by side in worker processes (a figure is a
+third of a second of drawing, and they are independent of each other).
 """
 
 from __future__ import annotations
 
 import math
+import os
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Mapping, Sequence
+from typing import Any, Callable, Mapping, Sequence
 
 import matplotlib
 
@@ -36,6 +41,8 @@ from matplotlib.figure import Figure  # noqa: E402
 
 __all__ = [
     "save",
+    "FigureJob",
+    "render",
     "fig6_tracking",
     "fig7_moment_arm",
     "fig8_constant_torque_rf",
@@ -84,6 +91,55 @@ def save(fig: Figure, path: str | Path, svg: bool = False) -> list[Path]:
         out.append(path.with_suffix(".svg"))
     plt.close(fig)
     return out
+
+
+@dataclass(frozen=True)
+class FigureJob:
+    """One figure to make: ``build(*args)`` (a module-level function returning a Figure, or None
+    for a figure with nothing to show) saved as ``name`` (PNG, and SVG with ``svg``)."""
+
+    name: str
+    build: Callable[..., Figure | None]
+    args: tuple = ()
+    svg: bool = False
+
+
+def _render_one(job: FigureJob, out: Path) -> list[str] | None:
+    fig = job.build(*job.args)
+    return None if fig is None else [p.name for p in save(fig, out / job.name, svg=job.svg)]
+
+
+def render(jobs: Sequence[FigureJob], out: str | Path, *, workers: int | None = None) -> list[list[str] | None]:
+    """Build and save every job's figure into the folder ``out``.
+
+    Parameters
+    ----------
+    jobs : sequence of FigureJob
+    out : str or Path
+        Folder of the files.
+    workers : int, optional
+        Processes drawing side by side (default: the CPU count). They are forked from this one
+        where :func:`subjects.workers.start_method` allows it (no pickling of modules, no imports
+        to repeat); where it does not, a worker would spend longer starting than drawing, and
+        every figure is drawn here, one after the other. The files are the same either way.
+
+    Returns
+    -------
+    list
+        Per job, in order, the names of the files written, or None where ``build`` returned None.
+    """
+    from subjects.workers import start_method
+
+    out = Path(out)
+    n = min(len(jobs), workers if workers is not None else (os.cpu_count() or 1))
+    if n < 2 or start_method() != "fork":
+        return [_render_one(job, out) for job in jobs]
+    import multiprocessing
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as pool:
+        futures = [pool.submit(_render_one, job, out) for job in jobs]
+        return [f.result() for f in futures]
 
 
 def _knee_axis(ax, lo: float = 45.0, hi: float = 90.0) -> None:

@@ -379,38 +379,39 @@ def _html_table(df: pd.DataFrame, formats: Mapping[str, str] | None = None, max_
 # Figures
 
 
-def _figures(fa: FolderAnalysis, out: Path, notes: list[str]) -> list[tuple[str, str, str, list[str]]]:
-    """Write every figure; return (anchor, title, caption, [file names]) in report order."""
+def _figures(fa: FolderAnalysis, notes: list[str]) -> tuple[list[figures.FigureJob], list[tuple[str, str, str]]]:
+    """Every figure of the report's figure section, to draw (:func:`analysis.figures.render`), and
+    its (anchor, title, caption), in report order."""
     doc = fa.document
-    figs: list[tuple[str, str, str, list[str]]] = []
+    jobs: list[figures.FigureJob] = []
+    texts: list[tuple[str, str, str]] = []
 
-    def add(name: str, title: str, caption: str, fig, svg: bool = False) -> None:
-        if fig is None:
-            return
-        files = figures.save(fig, out / name, svg=svg)
-        figs.append((name, title, caption, [f.name for f in files]))
+    def add(name: str, title: str, caption: str, build, *args, svg: bool = False) -> None:
+        # Drawn later, all at once (figures.render in write_report: side by side in worker processes).
+        jobs.append(figures.FigureJob(name, build, args, svg))
+        texts.append((name, title, caption))
 
     add("fig13_set_means", "Fig. 13 — normalised EMG per set", (
         "Cohort mean ± SD (error bars) of each subject's mean normalised EMG over 90°→45°, per set of the proposed method, "
         "with the least-squares line through the set means. Brackets: adjacent sets, one-tailed paired t-test; * p < 0.05."
-    ), figures.fig13_set_means(doc), svg=True)
+    ), figures.fig13_set_means, doc, svg=True)
     rep = representative_subject(fa.results)
     bench200 = next((b for b in doc["benchmark"] if math.isclose(b["f5d_N"], 200.0)), None) or (doc["benchmark"][0] if doc["benchmark"] else None)
     p_lab, c_lab = (bench200["proposed_set"], bench200["constant_set"]) if bench200 else ("set1", "ct200")
     add("fig11_binned_emg", f"Fig. 11 — one subject, {p_lab} vs {c_lab}", (
         f"{rep.subject} (median benchmark reduction at 200 N): mean ± SD of the normalised EMG in 0.5° bins over all "
         "repetitions; (a) proposed method, (b) constant knee torque."
-    ), figures.fig11_binned_emg(rep, p_lab, c_lab))
+    ), figures.fig11_binned_emg, rep, p_lab, c_lab)
     add("fig12_rmsd", "Fig. 12 — RMS deviation, proposed vs constant torque", (
         "Each subject's RMS deviation of the binned normalised EMG from its own mean over the range, divided by the "
         "constant-torque value at the same f5d (the benchmark is 1). Bars: cohort mean ± SD; dots: subjects; p: one-tailed paired t-test."
-    ), figures.fig12_rmsd(doc))
+    ), figures.fig12_rmsd, doc)
     add("fig_subjects", "Per-subject overview", "Each subject's set means vs f5d; subjects with flagged issues are marked.",
-        figures.fig_subject_overview(doc))
+        figures.fig_subject_overview, doc)
     add("fig_ground_truth", "Ground truth (simulated subjects)", (
         "(a) The true rectus femoris force of each simulated subject, mean over the range, against the desired f5d; "
         "(b) normalised EMG against that force. The gap between (a) and the identity line is the nominal model's error for the subject."
-    ), figures.fig_ground_truth(doc))
+    ), figures.fig_ground_truth, doc)
     if doc.get("adaptive_summary"):
         from analysis.adaptive import LAST_REPS, fig_learning_curves
 
@@ -419,7 +420,7 @@ def _figures(fa: FolderAnalysis, out: Path, notes: list[str]) -> list[tuple[str,
             "force profile adapted from the EMG (solid, one line per f5d) and the open-loop constant-torque sets of the same "
             f"sessions (dashed): (a) normalised EMG, what the update flattens; (b) the true rectus femoris force. The table "
             f"'Adaptive sets' compares the last {LAST_REPS} repetitions."
-        ), fig_learning_curves(doc))
+        ), fig_learning_curves, doc)
     # Model and device figures from the sessions' own records.
     extra0 = next((e for e in fa.extras if e), None) or {}
     plan = next((e["plan"] for e in fa.extras if e and e.get("plan")), None)
@@ -429,10 +430,10 @@ def _figures(fa: FolderAnalysis, out: Path, notes: list[str]) -> list[tuple[str,
             notes.append(f"sessions ran different plans ({', '.join(differing)} differ from the first); Figs. 8 and 10 show the first")
         add("fig10_actuator_forces", "Fig. 10 — planned actuator forces", (
             "The actuator force the plan (attachment plan.json) commands along the range for each set; dashed: the benchmark's constant-torque forces."
-        ), figures.fig10_actuator_forces(plan))
+        ), figures.fig10_actuator_forces, plan)
         add("fig8_constant_torque_rf", "Fig. 8 — RF force under constant torque (prediction)", (
             "The nominal model's predicted RF force under each benchmark set's constant knee torque, against the f5d it was derived from."
-        ), figures.fig8_constant_torque_rf(plan))
+        ), figures.fig8_constant_torque_rf, plan)
     else:
         notes.append("no session carries a plan.json attachment: Figs. 8 and 10 are left out")
     model_meta = (extra0.get("metadata") or {}).get("model") or {}
@@ -440,7 +441,7 @@ def _figures(fa: FolderAnalysis, out: Path, notes: list[str]) -> list[tuple[str,
         model, how = model_from_metadata(model_meta)
         hip = float((model_meta.get("geometry") or {}).get("hip_flexion_deg", 90.0))
         add("fig7_moment_arm", "Fig. 7 — RF knee moment arm", f"TABLE III rectus femoris knee moment arm at {hip:g}° hip flexion; {how}.",
-            figures.fig7_moment_arm(model, hip))
+            figures.fig7_moment_arm, model, hip)
     except IsotonicError as exc:
         notes.append(f"Fig. 7 left out: {exc}")
     trace_src = next((e for r, e in zip(fa.results, fa.extras) if e and r is rep and e.get("trace")), None) or next(
@@ -452,8 +453,8 @@ def _figures(fa: FolderAnalysis, out: Path, notes: list[str]) -> list[tuple[str,
             "(a) Reference force (the plan polynomial at the measured knee angle), force estimated from the chamber pressures "
             "(eq. 4, what the controller closes the loop on) and the load cell, over the first seconds of a set; "
             "(b) RMS error against the reference over each whole set, mean ± SD over subjects."
-        ), figures.fig6_tracking(trace_src["trace"] if trace_src else None, rows))
-    return figs
+        ), figures.fig6_tracking, trace_src["trace"] if trace_src else None, rows)
+    return jobs, texts
 
 
 def _plan_key(plan: Mapping[str, Any]) -> tuple:
@@ -756,9 +757,14 @@ def write_report(
     for name, df in tables.items():
         df.to_csv(out / f"{name}.csv", index=False)
     (out / "analysis.json").write_text(json.dumps(fa.document, indent=1, allow_nan=False))
-    figs = _figures(fa, out, notes)
-    from analysis.report_robustness import robustness_section
+    from analysis.report_robustness import robustness_figure, robustness_section
 
+    jobs, texts = _figures(fa, notes)
+    robustness_job = robustness_figure(fa)
+    # Every figure at once, side by side in worker processes (figures.render).
+    drawn = figures.render(jobs + ([robustness_job] if robustness_job else []), out)
+    figs = [(name, title, caption, files) for (name, title, caption), files in zip(texts, drawn) if files is not None]
+    robustness_html = robustness_section(fa, out, drawn[len(jobs)] if robustness_job else None)
     index = out / "index.html"
-    index.write_text(_page(fa, directory, figs, tables, notes, robustness_section(fa, out)), encoding="utf-8")
+    index.write_text(_page(fa, directory, figs, tables, notes, robustness_html), encoding="utf-8")
     return index

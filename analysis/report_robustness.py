@@ -64,8 +64,21 @@ def fig_robustness(curves: Sequence[Mapping[str, Any]], f5d_levels: Sequence[flo
     return fig
 
 
-def robustness_section(fa, out: Path) -> str:
-    """The HTML of the section (writes ``fig_robustness.png`` and ``robustness.csv`` into ``out``)."""
+def robustness_figure(fa) -> "figures.FigureJob | None":
+    """The section's figure as a job for :func:`analysis.figures.render` (None: the analysis has no
+    robustness rows), so that the report draws it side by side with its other figures."""
+    if not (fa.document.get("robustness") or []):
+        return None
+    return figures.FigureJob("fig_robustness", fig_robustness, (getattr(fa, "robustness_curves", []) or [],))
+
+
+#: ``robustness_section(figure_files=...)`` default: the section draws its figure itself.
+_DRAW_HERE: Any = object()
+
+
+def robustness_section(fa, out: Path, figure_files: "list[str] | None" = _DRAW_HERE) -> str:
+    """The HTML of the section (writes ``robustness.csv``, and ``fig_robustness.png`` unless
+    ``figure_files`` gives the files :func:`robustness_figure`'s job wrote (None: no figure))."""
     esc = html.escape
     doc = fa.document
     rows = doc.get("robustness") or []
@@ -86,10 +99,10 @@ def robustness_section(fa, out: Path) -> str:
         "1 − RMSD(plan) / RMSD(constant torque) of the true RF force about its own mean over the range; 1 is a perfectly "
         "flat force under the plan, 0 no better than constant torque, below 0 worse.</p>"
     )
-    fig = fig_robustness(getattr(fa, "robustness_curves", []) or [])
-    if fig is not None:
-        files = figures.save(fig, out / "fig_robustness")
-        png = next(f.name for f in files if f.name.endswith(".png"))
+    if figure_files is _DRAW_HERE:
+        figure_files = figures.render([robustness_figure(fa)], out)[0]
+    if figure_files:
+        png = next(f for f in figure_files if f.endswith(".png"))
         parts.append(
             f"<figure id='fig_robustness'><img src='{esc(png)}' alt='true RF force along the range'><figcaption>Cohort mean "
             "true RF force along 90°→45° under the plan (solid), under constant torque (dashed) and under the adaptive mode "
