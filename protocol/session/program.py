@@ -670,13 +670,19 @@ def run_program(
         from_block = 0
         if resumed:
             recorded = recorded_progress(root, config.subject_id)
-            if recorded.ended:
-                return {"subject": program.subject_label, "path": str(existing[-1]), "status": "already complete",
-                        "segments": len(existing)}
             differ = mismatched_options(program, metadata, recorded.metadata)
             was_order = _canonical(recorded.metadata.get("protocol", {}).get("set_order"))
             if not differ and was_order is not None and was_order != list(program.schedule.order):
                 differ = [f"the set order (recorded {was_order}, now {program.schedule.order})"]
+            if recorded.ended:
+                if differ:
+                    # Saying "already complete" would let the user believe these options were used.
+                    raise IsotonicError(
+                        f"{program.subject_label} is already complete, recorded with other options: " + "; ".join(differ)
+                        + ". Pass --overwrite to record it again with these, or leave them out to keep the recording"
+                    )
+                return {"subject": program.subject_label, "path": str(existing[-1]), "status": "already complete",
+                        "segments": len(existing)}
             if differ:
                 raise IsotonicError(
                     f"cannot resume {program.subject_label}: these options differ from the recorded session: "

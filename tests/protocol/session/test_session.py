@@ -3,6 +3,8 @@ resume), determinism across jobs, refusals."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import json
 import os
@@ -118,6 +120,9 @@ def test_refusals(tmp_path, short_session):
         run_session(config, resume=True, overwrite=True)
     done = run_session(config, resume=True)
     assert done["status"] == "already complete"
+    # A complete session resumed with other options is refused, naming them, not reported done.
+    with pytest.raises(IsotonicError, match=r"already complete, recorded with other options: --seed \(recorded 5.0, now 6.0\).*--overwrite"):
+        run_session(dataclasses.replace(config, seed=6), resume=True)
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     with pytest.raises(IsotonicError, match="cannot create the output folder"):
