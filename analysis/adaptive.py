@@ -10,10 +10,12 @@ should fall over the set; the open-loop sets of the same sessions (the constant-
 are the reference.
 
 The ``analyze`` document gains ``adaptive`` (one entry per subject and adaptive set: ``subject``,
-``set``, ``f5d_N``, ``rmsd_by_rep``, ``true_rf_rmsd_by_rep``, ``last5_true_rf_rmsd_N``),
+``set``, ``f5d_N``, ``rmsd_by_rep``, ``true_rf_rmsd_by_rep``, ``last5_true_rf_rmsd_N``, and the
+session's update law's ``emg_model`` and ``gain``),
 ``adaptive_open_loop`` (the same for the open-loop sets of those sessions) and
 ``adaptive_summary`` (per f5d: the cohort's mean learning curves and the last-five-repetition true-RF
-RMS deviation of the adaptive and the constant-torque sets, and their ratio).
+RMS deviation of the adaptive and the constant-torque sets, and their ratio; ``emg_models`` the
+EMG models the cohort's sessions adapted with).
 """
 
 from __future__ import annotations
@@ -27,7 +29,7 @@ import numpy as np
 from analysis.binning import BinParams, bin_by_angle
 from analysis.metrics import MIN_VALID_BINS, rms_deviation
 
-__all__ = ["LAST_REPS", "adaptive_document", "adaptive_labels", "rmsd_by_rep"]
+__all__ = ["LAST_REPS", "adaptive_document", "adaptive_labels", "adaptive_settings", "rmsd_by_rep"]
 
 #: Repetitions at the end of a set over which the learned state is judged (issue 17's target).
 LAST_REPS = 5
@@ -51,6 +53,23 @@ def adaptive_labels(metadata: Mapping[str, Any] | None) -> tuple[str, ...]:
         except ValueError:
             return ()
     return tuple(str(s) for s in sets) if isinstance(sets, (list, tuple)) else ()
+
+
+def adaptive_settings(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
+    """The update law's settings an adaptive session recorded (``adapt.settings``: ``gain``,
+    ``emg_model``, ...), empty for an open-loop session or a recording without them."""
+    rec = _json((metadata or {}).get("adapt"))
+    settings = _json(rec.get("settings")) if isinstance(rec, Mapping) else None
+    return dict(settings) if isinstance(settings, Mapping) else {}
+
+
+def _json(v: Any) -> Any:
+    if isinstance(v, str):
+        try:
+            return json.loads(v)
+        except ValueError:
+            return None
+    return v
 
 
 def rmsd_by_rep(set_result, channel: str, bins: BinParams = BinParams()) -> list[Optional[float]]:
@@ -89,7 +108,7 @@ def _last_mean(values: Sequence[Optional[float]], n: int = LAST_REPS) -> Optiona
     return float(np.mean(tail)) if tail else None
 
 
-def _entry(subject: str, s, bins: BinParams) -> dict[str, Any]:
+def _entry(subject: str, s, bins: BinParams, settings: Mapping[str, Any]) -> dict[str, Any]:
     emg = rmsd_by_rep(s, "emg_norm", bins)
     has_rf = any("rf_force_N" in r.channels for r in s.segments.reps)
     rf = rmsd_by_rep(s, "rf_force_N", bins) if has_rf else []
@@ -97,6 +116,8 @@ def _entry(subject: str, s, bins: BinParams) -> dict[str, Any]:
         "subject": subject, "set": s.segments.set_label, "set_index": s.segments.set_index, "method": s.segments.method,
         "f5d_N": s.segments.f5d_N, "rmsd_by_rep": emg, "true_rf_rmsd_by_rep": rf,
         "last5_rmsd": _last_mean(emg), "last5_true_rf_rmsd_N": _last_mean(rf) if rf else None,
+        # The session's update law: which EMG-to-force assumption (--adapt-emg-model) and gain.
+        "emg_model": settings.get("emg_model"), "gain": settings.get("gain"),
     }
 
 
@@ -124,8 +145,9 @@ def adaptive_document(results: Sequence[Any], bins: BinParams = BinParams()) -> 
         labels = set(getattr(r, "adaptive_sets", ()) or ())
         if not labels:
             continue
+        settings = getattr(r, "adapt_settings", None) or {}
         for s in r.sets:
-            (adaptive if s.segments.set_label in labels else open_loop).append(_entry(r.subject, s, bins))
+            (adaptive if s.segments.set_label in labels else open_loop).append(_entry(r.subject, s, bins, settings))
     if not adaptive:
         return {}
     summary = []
@@ -139,6 +161,7 @@ def adaptive_document(results: Sequence[Any], bins: BinParams = BinParams()) -> 
         c_m = float(np.mean(c_last)) if c_last else None
         summary.append({
             "f5d_N": f5d, "sets": sorted({e["set"] for e in ad}), "n": len(ad),
+            "emg_models": sorted({str(e["emg_model"]) for e in ad if e["emg_model"] is not None}),
             "rmsd_by_rep": _mean_curve([e["rmsd_by_rep"] for e in ad]),
             "true_rf_rmsd_by_rep": _mean_curve([e["true_rf_rmsd_by_rep"] for e in ad]),
             "constant_torque_rmsd_by_rep": _mean_curve([e["rmsd_by_rep"] for e in ct]) if ct else None,

@@ -38,7 +38,7 @@ from typing import Any, Callable, Iterable, Mapping, Protocol, Sequence
 import numpy as np
 import pandas as pd
 
-from analysis.adaptive import adaptive_document, adaptive_labels
+from analysis.adaptive import adaptive_document, adaptive_labels, adaptive_settings
 from analysis.binning import BinnedCurve, BinParams, bin_by_angle
 from analysis.emg import EnvelopeParams, contiguous_runs, mvc_reference, normalise, resample_channels_to_clock, resample_to_clock, stream_envelope
 from analysis.metrics import (
@@ -170,6 +170,8 @@ class SubjectResult:
     planning: Mapping[str, Any] | None = None
     # Sets that adapted their profile repetition by repetition (--adapt; analysis.adaptive).
     adaptive_sets: tuple[str, ...] = field(default=())
+    # Their update law's recorded settings (``gain``, ``emg_model``, ...); empty when open loop.
+    adapt_settings: Mapping[str, Any] = field(default_factory=dict)
     # What `analysis.robustness` needs of the session (metadata and plan), None for a rig session.
     robustness_input: Any = None
 
@@ -405,6 +407,7 @@ def analyze_session(session: SessionLike, params: AnalysisParams = AnalysisParam
         recorded_warnings=tuple(getattr(session, "recorded_warnings", ()) or ()),
         planning=_planning_with_evaluation(session),
         adaptive_sets=adaptive_labels(getattr(session, "metadata", None)),
+        adapt_settings=adaptive_settings(getattr(session, "metadata", None)),
         robustness_input=_robustness_input(session),
     )
 

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from analysis.adaptive import adaptive_document, adaptive_labels, fig_learning_curves, rmsd_by_rep, summary_table_rows
+from analysis.adaptive import adaptive_document, adaptive_labels, adaptive_settings, fig_learning_curves, rmsd_by_rep, summary_table_rows
 
 
 def _set(label, method, f5d, amplitudes):
@@ -26,12 +26,14 @@ def test_rmsd_by_rep_is_each_repetitions_own_deviation():
 
 
 def test_document_compares_adaptive_with_constant_torque_over_the_last_reps():
-    r = SimpleNamespace(subject="sub-01", adaptive_sets=("set1",),
+    r = SimpleNamespace(subject="sub-01", adaptive_sets=("set1",), adapt_settings={"gain": 0.5, "emg_model": "hill"},
                         sets=(_set("set1", "proposed", 200.0, [0.1] * 3 + [0.02] * 5), _set("ct200", "constant_torque", 200.0, [0.1] * 8)))
     open_loop = SimpleNamespace(subject="sub-02", adaptive_sets=(), sets=(_set("set1", "proposed", 200.0, [0.1] * 8),))
     doc = adaptive_document([r, open_loop])
     assert [e["set"] for e in doc["adaptive"]] == ["set1"] and [e["set"] for e in doc["adaptive_open_loop"]] == ["ct200"]
+    assert (doc["adaptive"][0]["emg_model"], doc["adaptive"][0]["gain"]) == ("hill", 0.5)
     (summary,) = doc["adaptive_summary"]
+    assert summary["emg_models"] == ["hill"]
     assert summary["last5_true_rf_ratio_to_constant"] == pytest.approx(0.2, rel=0.02)
     assert len(summary["rmsd_by_rep"]) == 8
     assert summary_table_rows(doc)[0]["ratio_to_constant_torque"] == pytest.approx(0.2, rel=0.02)
@@ -43,3 +45,10 @@ def test_adaptive_labels_from_metadata():
     assert adaptive_labels({"adapt": {"sets": ["set1", "set2"]}}) == ("set1", "set2")
     assert adaptive_labels({"adapt": {"sets": '["set3"]'}}) == ("set3",)
     assert adaptive_labels({}) == () and adaptive_labels(None) == ()
+
+
+def test_adaptive_settings_from_metadata():
+    # As the runner records them: the settings JSON inside the adapt record's field.
+    assert adaptive_settings({"adapt": {"settings": '{"gain": 0.5, "emg_model": "proportional"}'}}) == {"gain": 0.5, "emg_model": "proportional"}
+    assert adaptive_settings({"adapt": '{"settings": {"gain": 0.2}}'}) == {"gain": 0.2}
+    assert adaptive_settings({}) == {} and adaptive_settings(None) == {} and adaptive_settings({"adapt": {"settings": "not json"}}) == {}
