@@ -2,13 +2,16 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
 import sys
 import threading
+from pathlib import Path
 
 import pytest
 
 from subjects.errors import IsotonicError
-from subjects.workers import START_METHOD_ENV, start_method, worker_context
+from subjects.workers import START_METHOD_ENV, start_method
 
 
 @pytest.fixture(autouse=True)
@@ -18,10 +21,12 @@ def no_override(monkeypatch):
 
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="forking is chosen on Linux only")
 def test_forks_on_linux_while_only_the_main_thread_runs():
-    if threading.active_count() != 1:
-        pytest.skip("another test left a thread running")
-    assert start_method() == "fork"
-    assert worker_context().get_start_method() == "fork"
+    # A fresh interpreter: in this one, other tests may have left threads running.
+    code = "from subjects.workers import start_method, worker_context; print(start_method(), worker_context().get_start_method())"
+    env = {k: v for k, v in os.environ.items() if k != START_METHOD_ENV}
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=env,
+                         cwd=Path(__file__).resolve().parents[2])
+    assert out.stdout.split() == ["fork", "fork"]
 
 
 def test_spawns_while_another_thread_runs():
