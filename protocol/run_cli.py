@@ -289,7 +289,8 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
 
 
 def _start_pool(configs, jobs, overwrite, resume, after=None) -> tuple:
-    """The cohort's worker pool with every subject submitted: ``(pool, futures, updates, stop)``.
+    """The cohort's worker pool with every subject submitted: ``(pool, futures, updates, stop,
+    forked)``.
 
     Started before any thread of this process (:func:`subjects.workers.start_method`), its
     processes forked or spawned at the first submit."""
@@ -304,7 +305,7 @@ def _start_pool(configs, jobs, overwrite, resume, after=None) -> tuple:
     except BaseException:
         pool.shutdown(wait=False, cancel_futures=True)
         raise
-    return pool, futures, updates, stop
+    return pool, futures, updates, stop, ctx.get_start_method() == "fork"
 
 
 def _run_parallel(started, results, progress, tasks, total) -> None:
@@ -312,7 +313,7 @@ def _run_parallel(started, results, progress, tasks, total) -> None:
     import signal
     import time
 
-    pool, futures, updates, stop = started
+    pool, futures, updates, stop, forked = started
     try:
         pending = set(futures)
         while pending:
@@ -325,6 +326,10 @@ def _run_parallel(started, results, progress, tasks, total) -> None:
             for f in [f for f in pending if f.done()]:
                 pending.discard(f)
                 results[futures[f]] = f.result()  # re-raises a worker's IsotonicError
+        # Every subject is done. Forked workers exit at once: wait for them and the pool's threads,
+        # so that what runs next here (the study's report) may fork again. Spawned ones wind their
+        # interpreters down for a second or two: not waited for.
+        pool.shutdown(wait=forked)
     except KeyboardInterrupt:
         stop.set()  # queued subjects return at once instead of starting
         for f in futures:

@@ -235,3 +235,27 @@ def test_view_envelope_is_causal_and_matches_the_online_one():
     # the same chain tick by tick; they differ only in how the filters start, which the 1 Hz
     # high-pass forgets within ~2 s
     np.testing.assert_allclose(per_tick[t > 2.5], env[t > 2.5], rtol=0.05)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are forked on Linux only")
+def test_a_forked_cohort_leaves_no_thread_behind(tmp_path):
+    # What runs after a cohort in the same process (the study's report) may then fork its own
+    # workers. A fresh interpreter: in this one, other tests may have left threads running.
+    code = (
+        "import sys, threading\n"
+        "from pathlib import Path\n"
+        "from protocol.run_cli import run_cohort\n"
+        "from protocol.session.program import SessionConfig\n"
+        "from protocol.session.schedule import ProtocolSettings\n"
+        "from subjects.workers import start_method\n"
+        "quick = ProtocolSettings(reps_per_set=1, rest_s=0.0, practice_reps=0)\n"
+        "configs = [SessionConfig(subject_id=i, seed=3, out_dir=Path(sys.argv[1]), body='nine-muscle', protocol=quick) for i in (1, 2)]\n"
+        "assert start_method() == 'fork'\n"
+        "run_cohort(configs, 2, show_progress=True)\n"
+        "print(threading.active_count(), start_method())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "ISOTONIC_START_METHOD"}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env,
+                         cwd=Path(__file__).resolve().parents[3])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["1", "fork"]
