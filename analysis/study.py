@@ -1075,9 +1075,11 @@ def analyze_recorded(config: Any, result: Mapping[str, Any], *, params: Analysis
     return str(first.resolve()), _analyze_one(first, params=params, read=read_for_analysis, collect=collect)
 
 
-# Below this much recording, starting worker processes (about a second each: numpy, pandas, Arrow,
-# scipy imports) costs more than reading the sessions in this process.
-_PARALLEL_MIN_BYTES = 64 * 2**20
+# Below this much recording, starting worker processes costs more than reading the sessions in
+# this process: about a second each when spawned (numpy, pandas, Arrow, scipy imports), a few
+# hundredths when forked (subjects.workers), where two short sessions are already worth sharing.
+_PARALLEL_MIN_BYTES_FORKED = 4 * 2**20
+_PARALLEL_MIN_BYTES_SPAWNED = 64 * 2**20
 
 
 def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers: int) -> list[tuple]:
@@ -1170,7 +1172,9 @@ def _default_jobs(files: Sequence[Path]) -> int:
         size = sum(p.stat().st_size for f in files for p in f.parent.glob("*.mcap"))
     except OSError:
         size = 0
-    if size < _PARALLEL_MIN_BYTES:
+    from subjects.workers import start_method
+
+    if size < (_PARALLEL_MIN_BYTES_FORKED if start_method() == "fork" else _PARALLEL_MIN_BYTES_SPAWNED):
         return 1
     return max(1, min(os.cpu_count() or 1, len(files)))
 
@@ -1195,8 +1199,8 @@ def analyze_folder_detailed(
         ``path -> session``; defaults to `read_for_analysis` (``sessions.reader`` underneath).
     jobs : int, optional
         Processes analysing sessions, this one included (default: the CPU count, at most one per
-        session, and only this one for less than 64 MB of recordings, where starting workers costs
-        more than it saves); see `_share_work`. Only the default reader runs in workers: a reader
+        session, and only this one for less than 64 MB of recordings, 4 MB where workers are
+        forked, where starting workers costs more than it saves); see `_share_work`. Only the default reader runs in workers: a reader
         passed in may be a closure over objects in this process, so it is always called here, one
         session at a time.
     collect : callable, optional
