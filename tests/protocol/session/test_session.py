@@ -3,6 +3,8 @@ resume), determinism across jobs, refusals."""
 
 from __future__ import annotations
 
+import dataclasses
+
 import hashlib
 import json
 import os
@@ -118,6 +120,9 @@ def test_refusals(tmp_path, short_session):
         run_session(config, resume=True, overwrite=True)
     done = run_session(config, resume=True)
     assert done["status"] == "already complete"
+    # A complete session resumed with other options is refused, naming them, not reported done.
+    with pytest.raises(IsotonicError, match=r"already complete, recorded with other options: --seed \(recorded 5.0, now 6.0\).*--overwrite"):
+        run_session(dataclasses.replace(config, seed=6), resume=True)
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
     with pytest.raises(IsotonicError, match="cannot create the output folder"):
@@ -230,3 +235,27 @@ def test_view_envelope_is_causal_and_matches_the_online_one():
     # the same chain tick by tick; they differ only in how the filters start, which the 1 Hz
     # high-pass forgets within ~2 s
     np.testing.assert_allclose(per_tick[t > 2.5], env[t > 2.5], rtol=0.05)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="workers are forked on Linux only")
+def test_a_forked_cohort_leaves_no_thread_behind(tmp_path):
+    # What runs after a cohort in the same process (the study's report) may then fork its own
+    # workers. A fresh interpreter: in this one, other tests may have left threads running.
+    code = (
+        "import sys, threading\n"
+        "from pathlib import Path\n"
+        "from protocol.run_cli import run_cohort\n"
+        "from protocol.session.program import SessionConfig\n"
+        "from protocol.session.schedule import ProtocolSettings\n"
+        "from subjects.workers import start_method\n"
+        "quick = ProtocolSettings(reps_per_set=1, rest_s=0.0, practice_reps=0)\n"
+        "configs = [SessionConfig(subject_id=i, seed=3, out_dir=Path(sys.argv[1]), body='nine-muscle', protocol=quick) for i in (1, 2)]\n"
+        "assert start_method() == 'fork'\n"
+        "run_cohort(configs, 2, show_progress=True)\n"
+        "print(threading.active_count(), start_method())\n"
+    )
+    env = {k: v for k, v in os.environ.items() if k != "ISOTONIC_START_METHOD"}
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, env=env,
+                         cwd=Path(__file__).resolve().parents[3])
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split()[-2:] == ["1", "fork"]
