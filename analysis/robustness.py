@@ -360,19 +360,14 @@ def _ascending(knee, values) -> tuple[np.ndarray, np.ndarray]:
     return knee[order], np.asarray(values, float)[order]
 
 
-def _iterate_adaptive(qs: "_QuasiStatic", subject, sets: "_AdaptiveSets", recorded_settings, sweep: np.ndarray, first_response) -> dict:
-    """The adaptive variants (:data:`ADAPT_VARIANTS`) for one body and seat rule: ``ADAPT_REPS``
-    repetitions of the update law against the quasi-static response, every variant and set solved
-    in one batch per repetition. Returns, per variant, the true RF force of each repetition
-    (``(R, P, M)``, ascending knee) and whether every repetition was feasible (``(P,)``)."""
-    return _iterate_adaptive_rules([(qs, sets, first_response)], subject, recorded_settings, sweep)[0]
-
-
 def _iterate_adaptive_rules(items: Sequence[tuple], subject, recorded_settings, sweep: np.ndarray) -> list[dict]:
-    """:func:`_iterate_adaptive` of several seat rules of one body (``items``: ``(qs, sets,
-    first_response)`` each), repetition by repetition side by side: each rule's own batched solve,
-    and one update of the law for every rule's rows (the law is row by row: each row gets what its
-    rule's batch alone gives). A rule whose profiles all stay in the dead band stops on its own."""
+    """The adaptive variants (:data:`ADAPT_VARIANTS`) for several seat rules of one body (``items``:
+    ``(qs, sets, first_response)`` each): ``ADAPT_REPS`` repetitions of the update law against the
+    quasi-static response, every variant and set of a rule solved in one batch per repetition, the
+    rules side by side with one update of the law for all their rows (the law is row by row: each
+    row gets what its rule alone gives). A rule whose profiles all stay in the dead band stops on
+    its own. Returns, per rule and variant, the true RF force of each repetition (``(R, P, M)``,
+    ascending knee) and whether every repetition was feasible (``(P,)``)."""
     from subjects.adaptive_law import update_profiles
 
     V = len(ADAPT_VARIANTS)
