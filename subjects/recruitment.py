@@ -105,6 +105,56 @@ def _dual_value(M, b, lo, hi, lam, kk, mu, v):  # mu: (k,) per-row elastic weigh
 
 
 @njit(cache=True, inline="always", error_model="numpy")
+def _gram5(M, v, lo, hi, H):
+    """The lower triangle of the free muscles' Gram matrix for five rows, H[j, q] = sum over free i
+    (``lo < v < hi``) with ``M[j, i] != 0`` of ``M[j, i] M[q, i]``, in muscle order: the general loop's
+    sums, accumulated in registers (the 40-muscle body's case)."""
+    h00 = h10 = h11 = h20 = h21 = h22 = h30 = h31 = h32 = h33 = h40 = h41 = h42 = h43 = h44 = 0.0
+    for i in range(M.shape[1]):
+        if lo[i] < v[i] < hi[i]:
+            m0 = M[0, i]
+            m1 = M[1, i]
+            m2 = M[2, i]
+            m3 = M[3, i]
+            m4 = M[4, i]
+            if m0 != 0.0:
+                h00 += m0 * m0
+            if m1 != 0.0:
+                h10 += m1 * m0
+                h11 += m1 * m1
+            if m2 != 0.0:
+                h20 += m2 * m0
+                h21 += m2 * m1
+                h22 += m2 * m2
+            if m3 != 0.0:
+                h30 += m3 * m0
+                h31 += m3 * m1
+                h32 += m3 * m2
+                h33 += m3 * m3
+            if m4 != 0.0:
+                h40 += m4 * m0
+                h41 += m4 * m1
+                h42 += m4 * m2
+                h43 += m4 * m3
+                h44 += m4 * m4
+    H[0, 0] = h00
+    H[1, 0] = h10
+    H[1, 1] = h11
+    H[2, 0] = h20
+    H[2, 1] = h21
+    H[2, 2] = h22
+    H[3, 0] = h30
+    H[3, 1] = h31
+    H[3, 2] = h32
+    H[3, 3] = h33
+    H[4, 0] = h40
+    H[4, 1] = h41
+    H[4, 2] = h42
+    H[4, 3] = h43
+    H[4, 4] = h44
+
+
+@njit(cache=True, inline="always", error_model="numpy")
 def _chol_solve(H, r, kk, d, L, y):
     """Solve H d = r for symmetric positive definite kk x kk H (Cholesky into the work array L, (k, k),
     forward result in y, (k,)). False if not PD."""
@@ -168,26 +218,51 @@ def _newton_one(M, b, lo, hi, lam, kk, elastic, x, max_iter, rel_tol, work, drop
         for i in range(n):
             x[i] = min(max(v[i], lo[i]), hi[i])
         rmax = 0.0
-        for j in range(kk):
-            s = b[j] - mu[j] * lam[j]
+        if kk == 5:
+            # The five rows' sums side by side (each in muscle order, as the loop below).
+            s0 = b[0] - mu[0] * lam[0]
+            s1 = b[1] - mu[1] * lam[1]
+            s2 = b[2] - mu[2] * lam[2]
+            s3 = b[3] - mu[3] * lam[3]
+            s4 = b[4] - mu[4] * lam[4]
             for i in range(n):
-                s -= M[j, i] * x[i]
-            r[j] = s
-            rmax = max(rmax, abs(s))
+                xi = x[i]
+                s0 -= M[0, i] * xi
+                s1 -= M[1, i] * xi
+                s2 -= M[2, i] * xi
+                s3 -= M[3, i] * xi
+                s4 -= M[4, i] * xi
+            r[0] = s0
+            r[1] = s1
+            r[2] = s2
+            r[3] = s3
+            r[4] = s4
+            for j in range(5):
+                rmax = max(rmax, abs(r[j]))
+        else:
+            for j in range(kk):
+                s = b[j] - mu[j] * lam[j]
+                for i in range(n):
+                    s -= M[j, i] * x[i]
+                r[j] = s
+                rmax = max(rmax, abs(s))
         if rmax <= tol:
             return True, it
         if it == max_iter:
             break
-        for j in range(kk):
-            for q in range(j + 1):
-                H[j, q] = 0.0
-        for i in range(n):
-            if lo[i] < v[i] < hi[i]:
-                for j in range(kk):
-                    mj = M[j, i]
-                    if mj != 0.0:
-                        for q in range(j + 1):
-                            H[j, q] += mj * M[q, i]
+        if kk == 5:
+            _gram5(M, v, lo, hi, H)
+        else:
+            for j in range(kk):
+                for q in range(j + 1):
+                    H[j, q] = 0.0
+            for i in range(n):
+                if lo[i] < v[i] < hi[i]:
+                    for j in range(kk):
+                        mj = M[j, i]
+                        if mj != 0.0:
+                            for q in range(j + 1):
+                                H[j, q] += mj * M[q, i]
         for j in range(kk):
             H[j, j] += ridge + mu[j]
             for q in range(j):
