@@ -174,6 +174,19 @@ def evaluate_force_profile(body, knee_flexion_deg, actuator_force_N, device_torq
     return _QuasiStatic(body, knee_flexion_deg, device_torque_per_N, hip_flexion_deg, ankle_dorsiflexion_deg)(actuator_force_N)
 
 
+def _fine_grid(knee: np.ndarray) -> np.ndarray:
+    """``knee`` (M,) with each interval split into :data:`_REFINE` (``np.linspace`` of each interval,
+    endpoint excluded, then the last angle), shape ((M - 1) * _REFINE + 1,)."""
+    M = knee.size
+    if M > 1 and np.all((knee[1:] - knee[:-1]) / _REFINE != 0.0):
+        # Every interval in one linspace: each interval the same numbers as alone (numpy treats a
+        # zero step differently, and then for the whole array at once: those go one at a time).
+        return np.concatenate([np.linspace(knee[:-1], knee[1:], _REFINE, endpoint=False, axis=1).ravel(), knee[-1:]])
+    if M > 1:
+        return np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]])
+    return knee
+
+
 class _QuasiStatic:
     """:func:`evaluate_force_profile` for one body, sweep and posture: the muscles' geometry once,
     then any number of force profiles (the adaptive iteration solves ten in a row)."""
@@ -195,12 +208,12 @@ class _QuasiStatic:
             self.geo, self._tiles = shared.geo, shared._tiles
 
     def _geometry(self):
-        knee, M = self.knee, self.knee.size
+        knee = self.knee
         # Isometric at every angle. The body solves its passive fibre equilibrium every
         # _EQUILIBRIUM_STRIDE samples and interpolates (sized for 200 Hz movement: < 9 deg apart); on a
         # 0.5 deg grid that would be 20 deg apart, so read it on a grid _REFINE times finer and keep
         # every _REFINE-th row.
-        fine = np.concatenate([np.linspace(knee[i], knee[i + 1], _REFINE, endpoint=False) for i in range(M - 1)] + [knee[-1:]]) if M > 1 else knee
+        fine = _fine_grid(knee)
         geo = self.body.geometry(np.full(fine.size, self.hip), fine, np.full(fine.size, self.ankle))
         keep = np.arange(0, fine.size, _REFINE)
         return type(geo)(moment_arms_m=geo.moment_arms_m[keep], max_active_force_N=geo.max_active_force_N[keep],
@@ -213,23 +226,51 @@ class _QuasiStatic:
         if P not in cache:
             geo, M = self.geo, self.knee.size
             tile = lambda a: np.tile(a, (P,) + (1,) * (a.ndim - 1))  # noqa: E731
-            tiled = type(geo)(moment_arms_m=tile(geo.moment_arms_m), max_active_force_N=tile(geo.max_active_force_N),
+            # (The moment arms are tiled only for a full response, _full_geometry: the adaptive
+            # repetitions' batches never read them.)
+            tiled = type(geo)(moment_arms_m=None, max_active_force_N=tile(geo.max_active_force_N),
                               passive_force_N=tile(geo.passive_force_N), clipped_samples=geo.clipped_samples * P)
-            cache[P] = (tiled, np.tile(np.full(M, self.hip), P), np.tile(self.knee, P), np.tile(np.full(M, self.ankle), P), tile(self.per_N))
+            hip_all, knee_all, ankle_all = np.tile(np.full(M, self.hip), P), np.tile(self.knee, P), np.tile(np.full(M, self.ankle), P)
+            # The leg's weight at these postures and the recruitment's moments per activation (fresh
+            # muscles) do not depend on the force profile nor on the seat rule: once per body and P.
+            from subjects.leg import gravity_torques
+
+            gravity = gravity_torques(self.body.subject.model, hip_all, knee_all, ankle_all)
+            if "fixed" not in cache:
+                cache["fixed"] = self.body._fixed_problem(geo, np.ones((M, len(self.body.muscles))))
+            fixed = cache["fixed"].tiled(P, tiled)
+            cache[P] = (tiled, hip_all, knee_all, ankle_all, tile(self.per_N), gravity, fixed)
         return cache[P]
 
-    def __call__(self, actuator_force_N):
+    def __call__(self, actuator_force_N, *, drive_only: bool = False):
+        """The BodyResponse of the profiles (``drive_only``: only what the adaptive iteration reads,
+        :class:`_Drive`, the same numbers)."""
         body, knee = self.body, self.knee
         force = np.atleast_2d(np.asarray(actuator_force_N, float))
         if force.shape[1:] != knee.shape:
             raise IsotonicError("a force profile needs knee angles (M,), forces (M,) or (P, M) and device torques per newton (M, 3)")
         P, M = force.shape
-        geo, hip_all, knee_all, ankle_all, per_N_all = self._tiled(P)
-        demand, pressed = body.demand(hip_all, knee_all, ankle_all, per_N_all * force.reshape(-1)[:, None])
-        T = P * M
-        forces, activation, feasible, moments, residual = body._recruit(geo, demand, np.ones((T, len(body.muscles))), None)
+        geo, hip_all, knee_all, ankle_all, per_N_all, gravity, fixed = self._tiled(P)
+        demand, pressed = body.demand(hip_all, knee_all, ankle_all, per_N_all * force.reshape(-1)[:, None], gravity_Nm=gravity)
         # fs of 1 mHz: da/dt between angles vanishes, so the excitation equals the activation.
+        if drive_only:
+            return _Drive(*body._quasi_static_drive(fixed, demand, 1e-3))
+        T = P * M
+        if ("full", P) not in self._tiles:
+            full = dataclasses.replace(geo, moment_arms_m=np.tile(self.geo.moment_arms_m, (P, 1, 1)))
+            self._tiles[("full", P)] = dataclasses.replace(fixed, geo=full)
+        forces, activation, feasible, moments, residual = body._recruit_fixed(self._tiles[("full", P)], demand)
         return body._response(forces, activation, feasible, moments, residual, demand, pressed, np.ones((T, 6)), 1e-3, geo.clipped_samples)
+
+
+@dataclass(frozen=True)
+class _Drive:
+    """The fields of a quasi-static BodyResponse that the adaptive iteration reads (T,) each."""
+
+    rf_force_N: np.ndarray
+    feasible: np.ndarray
+    target_excitation: np.ndarray
+    crosstalk_excitation: np.ndarray
 
 
 def constant_torque_force_N(set_plan: Mapping[str, Any]) -> np.ndarray:
@@ -242,6 +283,16 @@ def constant_torque_force_N(set_plan: Mapping[str, Any]) -> np.ndarray:
 
 def _rmsd(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean((x - np.mean(x)) ** 2)))
+
+
+def _rmsd_rows(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`_rmsd` and ``np.mean`` of every row (last axis) of ``x`` (..., M) at once, bit for bit:
+    numpy sums each row along the last axis as it sums that row alone, when the rows' samples are
+    adjacent in memory (C order, or a reversed view of it; tests/analysis/test_robustness.py)."""
+    if x.ndim and abs(x.strides[-1]) != x.itemsize:
+        x = np.ascontiguousarray(x)
+    mean = np.mean(x, axis=-1)
+    return np.sqrt(np.mean((x - mean[..., None]) ** 2, axis=-1)), mean
 
 
 def noise_free_envelope(subject, target_excitation, crosstalk_excitation) -> np.ndarray:
@@ -309,51 +360,87 @@ def _ascending(knee, values) -> tuple[np.ndarray, np.ndarray]:
     return knee[order], np.asarray(values, float)[order]
 
 
-def _iterate_adaptive(qs: "_QuasiStatic", subject, sets: "_AdaptiveSets", recorded_settings, sweep: np.ndarray, first_response) -> dict:
-    """The adaptive variants (:data:`ADAPT_VARIANTS`) for one body and seat rule: ``ADAPT_REPS``
-    repetitions of the update law against the quasi-static response, every variant and set solved
-    in one batch per repetition. Returns, per variant, the true RF force of each repetition
-    (``(R, P, M)``, ascending knee) and whether every repetition was feasible (``(P,)``)."""
+def _iterate_adaptive_rules(items: Sequence[tuple], subject, recorded_settings, sweep: np.ndarray) -> list[dict]:
+    """The adaptive variants (:data:`ADAPT_VARIANTS`) for several seat rules of one body (``items``:
+    ``(qs, sets, first_response)`` each): ``ADAPT_REPS`` repetitions of the update law against the
+    quasi-static response, every variant and set of a rule solved in one batch per repetition, the
+    rules side by side with one update of the law for all their rows (the law is row by row: each
+    row gets what its rule alone gives). A rule whose profiles all stay in the dead band stops on
+    its own. Returns, per rule and variant, the true RF force of each repetition (``(R, P, M)``,
+    ascending knee) and whether every repetition was feasible (``(P,)``)."""
     from subjects.adaptive_law import update_profiles
 
-    P, M = sets.start.shape
     V = len(ADAPT_VARIANTS)
     settings = [_adapt_settings(recorded_settings, model) for _, model, _ in ADAPT_VARIANTS]
     # The variants' settings differ only in the EMG model, which the caller applies to the EMG (the
     # law itself does not read it): one batched update for every variant and set.
     law = settings[0]
     assert all(dataclasses.replace(s, emg_model=law.emg_model) == law for s in settings)
-    F = np.tile(sets.start, (V, 1))  # (V*P, M): variant after variant
-    desired, sensitivity = np.tile(sets.desired, (V, 1)), np.tile(sets.sensitivity, (V, 1))
-    lo = np.tile(np.stack([np.broadcast_to(np.asarray(lim[0], float), (M,)) for lim in sets.limits]), (V, 1))
-    hi = np.tile(np.stack([np.broadcast_to(np.asarray(lim[1], float), (M,)) for lim in sets.limits]), (V, 1))
-    with_crosstalk = np.repeat([crosstalk for _, _, crosstalk in ADAPT_VARIANTS], P)[:, None]
-    hill_rows = np.repeat([model == "hill" for _, model, _ in ADAPT_VARIANTS], P)
-    rf_reps, feasible = [], np.ones(V * P, bool)
-    resp = first_response
+    states = []
+    for qs, sets, first in items:
+        P, M = sets.start.shape
+        st = {
+            "qs": qs, "sets": sets, "P": P, "M": M, "resp": first, "rf_reps": [], "feasible": np.ones(V * P, bool), "done": False,
+            "F": np.tile(sets.start, (V, 1)),  # (V*P, M): variant after variant
+            "desired": np.tile(sets.desired, (V, 1)), "sensitivity": np.tile(sets.sensitivity, (V, 1)),
+            "lo": np.tile(np.stack([np.broadcast_to(np.asarray(lim[0], float), (M,)) for lim in sets.limits]), (V, 1)),
+            "hi": np.tile(np.stack([np.broadcast_to(np.asarray(lim[1], float), (M,)) for lim in sets.limits]), (V, 1)),
+            "with_crosstalk": np.repeat([crosstalk for _, _, crosstalk in ADAPT_VARIANTS], P)[:, None],
+            "hill_rows": np.repeat([model == "hill" for _, model, _ in ADAPT_VARIANTS], P),
+        }
+        states.append(st)
+    grid = items[0][1].grid if items else None
+    stacked: dict = {}  # the law's fixed inputs of the rules still iterating, stacked once per such set
     for k in range(ADAPT_REPS):
-        if resp is None:
-            resp = qs(F[:, sweep])
-        rf = resp.rf_force_N.reshape(V * P, M)[:, ::-1]
-        feasible &= resp.feasible.reshape(V * P, M).all(axis=1)
-        rf_reps.append(rf)
+        active = [st for st in states if not st["done"]]
+        if not active:
+            break
+        emgs = []
+        for st in active:
+            VP, M = V * st["P"], st["M"]
+            resp = st["resp"]
+            if resp is None:
+                resp = st["qs"](st["F"][:, sweep], drive_only=True)
+            rf = resp.rf_force_N.reshape(VP, M)[:, ::-1]
+            st["feasible"] &= resp.feasible.reshape(VP, M).all(axis=1)
+            st["rf_reps"].append(rf)
+            st["rf"] = rf
+            if k == ADAPT_REPS - 1:
+                st["done"] = True
+                continue
+            target = resp.target_excitation.reshape(VP, M)[:, ::-1]
+            xt = resp.crosstalk_excitation.reshape(VP, M)[:, ::-1]
+            # Element-wise, so the batch gives each row what the row alone gives (the RF-only
+            # variant's EMG has no crosstalk).
+            emg = noise_free_envelope(subject, target, np.where(st["with_crosstalk"], xt, 0.0))
+            emg[st["hill_rows"]] = emg[st["hill_rows"]] * st["sets"].hill
+            emgs.append(emg)
         if k == ADAPT_REPS - 1:
             break
-        target = resp.target_excitation.reshape(V * P, M)[:, ::-1]
-        xt = resp.crosstalk_excitation.reshape(V * P, M)[:, ::-1]
-        before = F
-        # Element-wise, so the batch gives each row what the row alone gives (the RF-only
-        # variant's EMG has no crosstalk).
-        emg = noise_free_envelope(subject, target, np.where(with_crosstalk, xt, 0.0))
-        emg[hill_rows] = emg[hill_rows] * sets.hill
-        F = update_profiles(F, emg, desired, sensitivity, sets.grid, force_limits_low_N=lo, force_limits_high_N=hi, settings=law)
-        if np.array_equal(F, before):
-            # Every profile is within the dead band: the response and the update repeat exactly.
-            rf_reps.extend([rf] * (ADAPT_REPS - 1 - k))
-            break
-        resp = None
-    rf_all = np.stack(rf_reps)  # (R, V*P, M)
-    return {name: (rf_all[:, v * P:(v + 1) * P], feasible[v * P:(v + 1) * P]) for v, (name, _, _) in enumerate(ADAPT_VARIANTS)}
+        key = tuple(id(st) for st in active)
+        if key not in stacked:
+            stacked[key] = {name: np.concatenate([st[name] for st in active]) for name in ("desired", "sensitivity", "lo", "hi")}
+        fixed = stacked[key]
+        before = [st["F"] for st in active]
+        F_all = update_profiles(np.concatenate(before), np.concatenate(emgs), fixed["desired"], fixed["sensitivity"], grid,
+                                force_limits_low_N=fixed["lo"], force_limits_high_N=fixed["hi"], settings=law)
+        row = 0
+        for st, old in zip(active, before):
+            F = F_all[row:row + old.shape[0]]
+            row += old.shape[0]
+            if np.array_equal(F, old):
+                # Every profile is within the dead band: the response and the update repeat exactly.
+                st["rf_reps"].extend([st["rf"]] * (ADAPT_REPS - 1 - k))
+                st["done"] = True
+                continue
+            st["F"], st["resp"] = F, None
+    out = []
+    for st in states:
+        P = st["P"]
+        rf_all = np.stack(st["rf_reps"])  # (R, V*P, M)
+        feasible = st["feasible"]
+        out.append({name: (rf_all[:, v * P:(v + 1) * P], feasible[v * P:(v + 1) * P]) for v, (name, _, _) in enumerate(ADAPT_VARIANTS)})
+    return out
 
 
 def _planned_sets(plan: Mapping[str, Any]) -> list[Mapping[str, Any]]:
@@ -432,9 +519,12 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
     from analysis.adaptive import LAST_REPS
 
     for body_name in bodies:
-        first_qs = None
+        first_qs, first_body, seated = None, None, []
         for rule in supports:
-            body = make_body(subject, body_name, support=rule, planner_support=planner_support, fatigue=False)
+            if first_body is None:
+                body = first_body = make_body(subject, body_name, support=rule, planner_support=planner_support, fatigue=False)
+            else:
+                body = first_body.with_support(rule)
             qs = _QuasiStatic(body, knee_sweep, per_N, inp.seated_hip_flexion_deg, inp.ankle_dorsiflexion_deg, first_qs)
             first_qs = first_qs or qs
             # Every profile of this body and rule in one batched solve (2 per f5d: plan, constant
@@ -450,7 +540,7 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
             # what a law that takes the EMG for the force cannot see.
             cap = qs.geo.max_active_force_N[:, body.index(body._rf)]  # sweep order: flexed -> extended
             capacity_ratio = float(cap[-1] / cap[0]) if cap[0] > 0 else None
-            variants, kept = {}, []
+            kept, first = [], None
             if adaptive is not None:
                 # Where the body cannot meet the plan's demand the forces are only the closest
                 # achievable: learning from them means nothing, and such solves are the slow ones.
@@ -459,11 +549,20 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
                 if kept:
                     rows_of = [v * A + a for v in range(len(ADAPT_VARIANTS)) for a in kept]
                     first = _take_profiles(resp, [2 * P + r for r in rows_of], grid.size)
-                    variants = _iterate_adaptive(qs, subject, adaptive.subset(kept), inp.adapt_settings, sweep, first)
+            seated.append((rule, qs, rf, feas, capacity_ratio, kept, first))
+        # The adaptive iteration of every rule of this body, repetition by repetition side by side.
+        iterated = [s for s in seated if s[5]]
+        results = _iterate_adaptive_rules([(s[1], adaptive.subset(s[5]), s[6]) for s in iterated], subject, inp.adapt_settings,
+                                          sweep) if iterated else []
+        variants_of = {s[0]: v for s, v in zip(iterated, results)}
+        for rule, qs, rf, feas, capacity_ratio, kept, _ in seated:
+            variants = variants_of.get(rule, {})
+            rmsd_rf, mean_rf = _rmsd_rows(rf)
+            by_rep_of = {name: _rmsd_rows(rf_reps)[0] for name, (rf_reps, _) in variants.items()}
             for i, (f5d, _, _) in enumerate(profiles):
                 plan_rf, ct_rf = rf[2 * i], rf[2 * i + 1]
-                r_plan, r_ct = _rmsd(plan_rf), _rmsd(ct_rf)
-                reducible = r_ct > _FLAT_N + _FLAT_FRACTION * abs(np.mean(ct_rf))
+                r_plan, r_ct = float(rmsd_rf[2 * i]), float(rmsd_rf[2 * i + 1])
+                reducible = r_ct > _FLAT_N + _FLAT_FRACTION * abs(mean_rf[2 * i + 1])
                 row = {
                     "subject": inp.subject, "body": body_name, "support": rule, "f5d_N": f5d, "knee_deg": grid,
                     "plan_rf_N": plan_rf, "constant_rf_N": ct_rf, "rmsd_plan_N": r_plan, "rmsd_constant_N": r_ct,
@@ -478,7 +577,7 @@ def subject_robustness(inp: RobustnessInput, bodies: Sequence[str] = _BODIES, su
                     if i not in adapt_idx or adapt_idx.index(i) not in kept:
                         continue
                     a = kept.index(adapt_idx.index(i))
-                    by_rep = [_rmsd(c) for c in rf_reps[:, a]]
+                    by_rep = by_rep_of[name][:, a].tolist()
                     last = float(np.mean(by_rep[-LAST_REPS:]))
                     row.update({f"{name}_rf_N": rf_reps[-1, a], f"rmsd_{name}_by_rep_N": by_rep, f"rmsd_{name}_N": last,
                                 f"{name}_reduction": (1.0 - last / r_ct) if reducible else None, f"{name}_feasible": bool(ok[a])})

@@ -33,7 +33,7 @@ the batched solver is checked and benchmarked against.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numba import njit
@@ -85,11 +85,15 @@ class Recruitment:
 @njit(cache=True, inline="always", error_model="numpy")
 def _dual_value(M, b, lo, hi, lam, kk, mu, v):  # mu: (k,) per-row elastic weights
     n = M.shape[1]
+    # v = M^T lam row by row: every v[i] gets the same sums in the same order (0 + M[0, i] lam[0] + ...)
+    # as a loop over i outside, and the inner loop over muscles vectorises.
+    l0 = lam[0]
     for i in range(n):
-        s = 0.0
-        for j in range(kk):
-            s += M[j, i] * lam[j]
-        v[i] = s
+        v[i] = 0.0 + M[0, i] * l0
+    for j in range(1, kk):
+        lj = lam[j]
+        for i in range(n):
+            v[i] += M[j, i] * lj
     psi = 0.0
     for i in range(n):
         c = min(max(v[i], lo[i]), hi[i])
@@ -98,6 +102,56 @@ def _dual_value(M, b, lo, hi, lam, kk, mu, v):  # mu: (k,) per-row elastic weigh
     for j in range(kk):
         d += lam[j] * b[j] - 0.5 * mu[j] * lam[j] * lam[j]
     return d - psi
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _gram5(M, v, lo, hi, H):
+    """The lower triangle of the free muscles' Gram matrix for five rows, H[j, q] = sum over free i
+    (``lo < v < hi``) with ``M[j, i] != 0`` of ``M[j, i] M[q, i]``, in muscle order: the general loop's
+    sums, accumulated in registers (the 40-muscle body's case)."""
+    h00 = h10 = h11 = h20 = h21 = h22 = h30 = h31 = h32 = h33 = h40 = h41 = h42 = h43 = h44 = 0.0
+    for i in range(M.shape[1]):
+        if lo[i] < v[i] < hi[i]:
+            m0 = M[0, i]
+            m1 = M[1, i]
+            m2 = M[2, i]
+            m3 = M[3, i]
+            m4 = M[4, i]
+            if m0 != 0.0:
+                h00 += m0 * m0
+            if m1 != 0.0:
+                h10 += m1 * m0
+                h11 += m1 * m1
+            if m2 != 0.0:
+                h20 += m2 * m0
+                h21 += m2 * m1
+                h22 += m2 * m2
+            if m3 != 0.0:
+                h30 += m3 * m0
+                h31 += m3 * m1
+                h32 += m3 * m2
+                h33 += m3 * m3
+            if m4 != 0.0:
+                h40 += m4 * m0
+                h41 += m4 * m1
+                h42 += m4 * m2
+                h43 += m4 * m3
+                h44 += m4 * m4
+    H[0, 0] = h00
+    H[1, 0] = h10
+    H[1, 1] = h11
+    H[2, 0] = h20
+    H[2, 1] = h21
+    H[2, 2] = h22
+    H[3, 0] = h30
+    H[3, 1] = h31
+    H[3, 2] = h32
+    H[3, 3] = h33
+    H[4, 0] = h40
+    H[4, 1] = h41
+    H[4, 2] = h42
+    H[4, 3] = h43
+    H[4, 4] = h44
 
 
 @njit(cache=True, inline="always", error_model="numpy")
@@ -164,26 +218,51 @@ def _newton_one(M, b, lo, hi, lam, kk, elastic, x, max_iter, rel_tol, work, drop
         for i in range(n):
             x[i] = min(max(v[i], lo[i]), hi[i])
         rmax = 0.0
-        for j in range(kk):
-            s = b[j] - mu[j] * lam[j]
+        if kk == 5:
+            # The five rows' sums side by side (each in muscle order, as the loop below).
+            s0 = b[0] - mu[0] * lam[0]
+            s1 = b[1] - mu[1] * lam[1]
+            s2 = b[2] - mu[2] * lam[2]
+            s3 = b[3] - mu[3] * lam[3]
+            s4 = b[4] - mu[4] * lam[4]
             for i in range(n):
-                s -= M[j, i] * x[i]
-            r[j] = s
-            rmax = max(rmax, abs(s))
+                xi = x[i]
+                s0 -= M[0, i] * xi
+                s1 -= M[1, i] * xi
+                s2 -= M[2, i] * xi
+                s3 -= M[3, i] * xi
+                s4 -= M[4, i] * xi
+            r[0] = s0
+            r[1] = s1
+            r[2] = s2
+            r[3] = s3
+            r[4] = s4
+            for j in range(5):
+                rmax = max(rmax, abs(r[j]))
+        else:
+            for j in range(kk):
+                s = b[j] - mu[j] * lam[j]
+                for i in range(n):
+                    s -= M[j, i] * x[i]
+                r[j] = s
+                rmax = max(rmax, abs(s))
         if rmax <= tol:
             return True, it
         if it == max_iter:
             break
-        for j in range(kk):
-            for q in range(j + 1):
-                H[j, q] = 0.0
-        for i in range(n):
-            if lo[i] < v[i] < hi[i]:
-                for j in range(kk):
-                    mj = M[j, i]
-                    if mj != 0.0:
-                        for q in range(j + 1):
-                            H[j, q] += mj * M[q, i]
+        if kk == 5:
+            _gram5(M, v, lo, hi, H)
+        else:
+            for j in range(kk):
+                for q in range(j + 1):
+                    H[j, q] = 0.0
+            for i in range(n):
+                if lo[i] < v[i] < hi[i]:
+                    for j in range(kk):
+                        mj = M[j, i]
+                        if mj != 0.0:
+                            for q in range(j + 1):
+                                H[j, q] += mj * M[q, i]
         for j in range(kk):
             H[j, j] += ridge + mu[j]
             for q in range(j):
@@ -323,13 +402,39 @@ def _row_abs_max(a: np.ndarray) -> np.ndarray:
     return out
 
 
+@dataclass(frozen=True)
+class PreparedMoments:
+    """Moments per activation ``M`` (N, k, n) checked once (contiguous, finite, which rows are zero
+    for every sample), for :func:`solve_recruitment` to solve many demands with (the robustness
+    evaluation's repetitions): the results are those of passing ``M`` itself, bit for bit."""
+
+    M: np.ndarray
+    #: (k,) bool: rows of M that are zero for every sample.
+    zero_rows: np.ndarray
+    #: ``np.take(M, keep, axis=1)`` per kept-rows tuple (filled on use).
+    kept: dict = field(default_factory=dict, compare=False, repr=False)
+
+
+def prepare_moments(moment_per_activation) -> PreparedMoments:
+    """``M`` (N, k, n) checked once for :func:`solve_recruitment` (see :class:`PreparedMoments`)."""
+    M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
+    if M.ndim != 3:
+        raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
+    if not math.isfinite(float(M.sum())) and not np.isfinite(M).all():
+        raise IsotonicError("moments per activation and demands must be finite")
+    N, k, n = M.shape
+    zero = np.array([not M[:, j, :].any() for j in range(k)], bool) if N else np.zeros(k, bool)
+    return PreparedMoments(M, zero)
+
+
 def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, inequality: bool = False) -> Recruitment:
     """Minimum-sum-of-squared-activation recruitment for N samples.
 
     Parameters
     ----------
-    moment_per_activation : array_like, shape (N, k, n)
-        ``M``: moment about each joint row per unit activation of each muscle (N m).
+    moment_per_activation : array_like, shape (N, k, n), or PreparedMoments
+        ``M``: moment about each joint row per unit activation of each muscle (N m); prepared once
+        (:func:`prepare_moments`) when many demands share it.
     demand : array_like, shape (N, k)
         ``b``: what the activations must produce (N m). With ``inequality`` the last row is
         ``m x <= h`` instead of an equality.
@@ -341,16 +446,24 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
     -------
     Recruitment
     """
-    M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
-    if M.ndim != 3:
-        raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
+    prepared = moment_per_activation if isinstance(moment_per_activation, PreparedMoments) else None
+    if prepared is not None:
+        M = prepared.M
+    else:
+        M = np.ascontiguousarray(np.asarray(moment_per_activation, float))
+        if M.ndim != 3:
+            raise IsotonicError(f"moment_per_activation must have shape (N, k, n), got {M.shape}")
     N, k, n = M.shape
     b = np.ascontiguousarray(np.broadcast_to(np.asarray(demand, float), (N, k)))
     lo = _bounds(lower, 0.0, N, n)
     hi = _bounds(upper, 1.0, N, n)
     # A finite sum means every term is finite (an inf or NaN cannot cancel); only an infinite or
-    # NaN sum needs the element-wise look.
-    if not (math.isfinite(float(M.sum())) and math.isfinite(float(b.sum()))) and not (np.isfinite(M).all() and np.isfinite(b).all()):
+    # NaN sum needs the element-wise look. (A prepared M was checked when it was prepared.)
+    if prepared is None:
+        finite = (math.isfinite(float(M.sum())) and math.isfinite(float(b.sum()))) or (np.isfinite(M).all() and np.isfinite(b).all())
+    else:
+        finite = math.isfinite(float(b.sum())) or bool(np.isfinite(b).all())
+    if not finite:
         raise IsotonicError("moments per activation and demands must be finite")
     if (lower is not None or upper is not None) and np.any(lo > hi):
         raise IsotonicError("every activation lower bound must not exceed its upper bound")
@@ -366,11 +479,22 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
         # Equality rows that are zero everywhere (a body without those degrees of freedom) are
         # left out: their multipliers stay exactly 0 and every other number comes out the same,
         # bit for bit, with fewer rows to carry.
-        zero = _zero_rows(M, b, k_eq)
+        if prepared is None:
+            zero = _zero_rows(M, b, k_eq)
+        else:
+            zero = prepared.zero_rows & (np.arange(k) < k_eq)
+            for j in np.flatnonzero(zero):
+                zero[j] = not b[:, j].any()
         if zero.any():
             keep = np.flatnonzero(~zero)
+            if prepared is None:
+                M_kept = np.take(M, keep, axis=1)
+            else:
+                M_kept = prepared.kept.get(tuple(keep))
+                if M_kept is None:
+                    M_kept = prepared.kept.setdefault(tuple(keep), np.take(M, keep, axis=1))
             lam_kept = np.empty((N, keep.size))
-            iters = int(_solve_batch(np.take(M, keep, axis=1), np.take(b, keep, axis=1), lo, hi, k_eq - int(zero.sum()),
+            iters = int(_solve_batch(M_kept, np.take(b, keep, axis=1), lo, hi, k_eq - int(zero.sum()),
                                      bool(inequality), x, lam_kept, ok, active, int(zero.sum())))
             lam[:, keep] = lam_kept
         else:
