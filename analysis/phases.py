@@ -19,6 +19,7 @@ constant-force case of the paper.
 
 from __future__ import annotations
 
+import functools
 import json
 from dataclasses import dataclass
 from typing import Any, Mapping
@@ -88,6 +89,27 @@ def _set_target(d: Mapping[str, Any], muscle: str, return_mode: str) -> SetTarge
     )
 
 
+@functools.lru_cache(maxsize=4)
+def _parsed_plan(raw: bytes | str) -> Any:
+    return json.loads(raw.decode("utf-8") if isinstance(raw, (bytes, bytearray)) else raw)
+
+
+def attached_plan(attachments: Mapping[str, bytes] | None) -> Any:
+    """The session's attached plan (``plan.json``) parsed, or None without one: parsed once per
+    attachment however many steps of the analysis read it (the plan's sets and the robustness
+    evaluation), so the document returned is shared: read it, never modify it.
+
+    Raises
+    ------
+    ValueError
+        The attachment is not JSON.
+    """
+    raw = (attachments or {}).get(PLAN_ATTACHMENT)
+    if raw is None:
+        return None
+    return _parsed_plan(raw if isinstance(raw, (bytes, str)) else bytes(raw))
+
+
 def plan_targets(attachments: Mapping[str, bytes] | None) -> dict[str, SetTarget]:
     """Per set label (proposed and benchmark sets), its target from the session's attached plan;
     empty when the session carries no plan.
@@ -97,11 +119,10 @@ def plan_targets(attachments: Mapping[str, bytes] | None) -> dict[str, SetTarget
     IsotonicError
         An attached plan that is not valid JSON or lacks a set's angles.
     """
-    raw = (attachments or {}).get(PLAN_ATTACHMENT)
-    if raw is None:
-        return {}
     try:
-        doc = json.loads(raw.decode("utf-8") if isinstance(raw, (bytes, bytearray)) else raw)
+        doc = attached_plan(attachments)
+        if doc is None:
+            return {}
         muscle = str(doc.get("muscle") or "rectus_femoris")
         mode = str(doc.get("return_mode") or "hold")
         return {t.label: t for t in (_set_target(d, muscle, mode) for d in [*doc.get("sets", []), *doc.get("benchmark", [])])}

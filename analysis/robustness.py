@@ -112,6 +112,7 @@ class RobustnessInput:
 def robustness_input(session: Any) -> RobustnessInput | None:
     """The robustness input of a session, or None when it lacks what is needed (a rig session, or a
     recording made before the runner recorded the fitted device)."""
+    from analysis.phases import attached_plan
     meta = getattr(session, "metadata", None) or {}
     fit = _load(meta.get("device_fit"))
     ses = _load(meta.get("session")) or {}
@@ -130,7 +131,7 @@ def robustness_input(session: Any) -> RobustnessInput | None:
         return RobustnessInput(
             subject=label, seed=int(ses["seed"]), subject_id=sid, seated_hip_flexion_deg=float(_load(fit["seated_hip_flexion_deg"])),
             ankle_dorsiflexion_deg=float(_load(fit["ankle_dorsiflexion_deg"])), device_knee_deg=knee, device_torque_per_N=torque,
-            plan=json.loads(raw_plan), nominal_model=_load(model.get("nominal_model")) or {},
+            plan=attached_plan(session.attachments), nominal_model=_load(model.get("nominal_model")) or {},
             planner_support=geometry.get("support") or {}, body=str(body.get("body", "")), support=str(body.get("support", "")),
             adapt_settings=_load((_load(meta.get("adapt")) or {}).get("settings")) or {},
         )

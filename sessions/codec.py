@@ -470,7 +470,7 @@ def decode_emg(msgs: TopicMessages) -> tuple[np.ndarray, np.ndarray, np.ndarray,
             )
             if ok:
                 t0[idx], fs[idx], lengths[idx] = rows["t0_s"], rows["fs_hz"], n4 // 4
-                pieces.append((idx, rows["samples_V"].astype(np.float64)))
+                pieces.append((idx, rows["samples_V"]))  # float32, widened as it is copied below
                 done = True
                 break
         if not done:
@@ -499,7 +499,7 @@ def decode_emg(msgs: TopicMessages) -> tuple[np.ndarray, np.ndarray, np.ndarray,
         if n == 0:
             continue
         lo, hi = int(offset[a]), int(offset[b])
-        samples[lo:hi] = rows_ab.ravel()
+        samples[lo:hi].reshape(b - a, n)[...] = rows_ab  # one pass: gathered, and float32 widened
         t[lo:hi] = (t0[a:b, None] + np.arange(n)[None, :] / fs[a:b, None]).ravel()
     return t, samples, fs, lengths
 
