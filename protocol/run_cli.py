@@ -262,9 +262,12 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
         raise IsotonicError("--jobs must be at least 1")
     results: dict[int, dict[str, Any]] = {}
     blocks_per_subject = _blocks_per_subject(configs[0]) if configs else 1
-    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not show_progress, transient=False)
-    # The workers start before the progress bar's refresh thread does: they may then be forked
-    # (subjects.workers), which saves each a second of imports.
+    # Redrawn by this function (auto_refresh off): a refresh thread would linger after the cohort
+    # and keep what runs next here (the study's report) from forking its workers.
+    progress = Progress(TextColumn("{task.description}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(), disable=not show_progress,
+                        transient=False, auto_refresh=False)
+    # The workers start before anything else: they may then be forked (subjects.workers), which
+    # saves each a second of imports.
     pool = _start_pool(configs, jobs, overwrite, resume, after) if jobs > 1 else None
     try:
         with progress:
@@ -274,7 +277,7 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
                 for c in configs:
                     def cb(key: str, sid=c.subject_id) -> None:
                         progress.update(tasks[sid], advance=1, description=f"sub-{sid:02d} {key}")
-                        progress.update(total, advance=1)
+                        progress.update(total, advance=1, refresh=True)
 
                     results[c.subject_id] = _after_session(after, c, run_or_exclude(c, overwrite=overwrite, resume=resume, progress=cb))
             else:
@@ -323,6 +326,7 @@ def _run_parallel(started, results, progress, tasks, total) -> None:
                 progress.update(total, advance=1)
             except queue.Empty:
                 pass
+            progress.refresh()  # at least every 0.1 s: the elapsed time runs on
             for f in [f for f in pending if f.done()]:
                 pending.discard(f)
                 results[futures[f]] = f.result()  # re-raises a worker's IsotonicError
