@@ -86,6 +86,19 @@ __all__ = [
 CI_LEVEL = 0.95  # every confidence interval in the analysis
 
 
+def import_libraries() -> None:
+    """Import the statistics libraries this module uses (pingouin, statsmodels; 0.6 s cold) ahead
+    of the first test. The folder analysis calls it in its own process while its workers read
+    sessions, so that a cold ``isotonic analyze`` does not import them on one core after the
+    sessions. A library that fails to import is reported where it is used, not here."""
+    try:
+        import pingouin  # noqa: F401
+        import statsmodels.regression.mixed_linear_model  # noqa: F401
+        import statsmodels.stats.anova  # noqa: F401
+    except ImportError:
+        pass
+
+
 def _finite(x: Sequence[float | None]) -> np.ndarray:
     a = np.array([np.nan if v is None else v for v in x], dtype=float)
     return a[np.isfinite(a)]

@@ -1082,14 +1082,16 @@ _PARALLEL_MIN_BYTES_FORKED = 4 * 2**20
 _PARALLEL_MIN_BYTES_SPAWNED = 64 * 2**20
 
 
-def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers: int) -> list[tuple]:
+def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers: int, *, meanwhile: Callable[[], None] | None = None) -> list[tuple]:
     """``[work(f) for f in files]`` on this process and ``n_workers`` worker processes.
 
     A spawned worker takes a second or two to start (numpy, pandas, Arrow, numba imports; a forked
     one a few hundredths, see :mod:`subjects.workers`), so this process does not wait for them: it works through the files from the back while the workers
     take them from the front, each worker one file at a time (the next is handed over the moment
     it finishes one), until the two ends meet. Which process analyses a file changes nothing in
-    the result. An exception in a worker stops the handing out and is raised here.
+    the result. An exception in a worker stops the handing out and is raised here. ``meanwhile``
+    runs here once the workers have their first files, before this process takes any (what this
+    process will need afterwards: the workers take more files while it runs).
     """
     import threading
     from concurrent.futures import ProcessPoolExecutor
@@ -1152,6 +1154,8 @@ def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers:
             with cond:
                 i = take_front()
             submit(i)
+        if meanwhile is not None:
+            meanwhile()
         while True:
             with cond:
                 i = take_back()
@@ -1236,7 +1240,10 @@ def analyze_folder_detailed(
         n_jobs = 1
     work = partial(_analyze_one, params=params, read=read, collect=collect)
     if n_jobs > 1:
-        fresh = _share_work(work, todo, n_jobs - 1)
+        from analysis.stats import import_libraries
+
+        # The cohort statistics' libraries, imported here while the workers start on the sessions.
+        fresh = _share_work(work, todo, n_jobs - 1, meanwhile=import_libraries)
     else:
         # One session in memory at a time: a raw stream of a whole session is tens of MB, the
         # per-subject result a few hundred kB.
