@@ -38,20 +38,8 @@ LAST_REPS = 5
 def adaptive_labels(metadata: Mapping[str, Any] | None) -> tuple[str, ...]:
     """The labels of the sets that adapted, from a session's ``adapt`` metadata record (empty when
     the session ran open loop)."""
-    rec = (metadata or {}).get("adapt")
-    if isinstance(rec, str):
-        try:
-            rec = json.loads(rec)
-        except ValueError:
-            return ()
-    if not isinstance(rec, Mapping):
-        return ()
-    sets = rec.get("sets")
-    if isinstance(sets, str):
-        try:
-            sets = json.loads(sets)
-        except ValueError:
-            return ()
+    rec = _json((metadata or {}).get("adapt"))
+    sets = _json(rec.get("sets")) if isinstance(rec, Mapping) else None
     return tuple(str(s) for s in sets) if isinstance(sets, (list, tuple)) else ()
 
 
@@ -64,6 +52,7 @@ def adaptive_settings(metadata: Mapping[str, Any] | None) -> dict[str, Any]:
 
 
 def _json(v: Any) -> Any:
+    """A metadata value that may be JSON text, parsed (None where the text is not JSON)."""
     if isinstance(v, str):
         try:
             return json.loads(v)

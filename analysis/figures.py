@@ -128,16 +128,16 @@ def render(jobs: Sequence[FigureJob], out: str | Path, *, workers: int | None = 
     list
         Per job, in order, the names of the files written, or None where ``build`` returned None.
     """
-    from subjects.workers import start_method
+    from concurrent.futures import ProcessPoolExecutor
+
+    from subjects.workers import worker_context
 
     out = Path(out)
     n = min(len(jobs), workers if workers is not None else (os.cpu_count() or 1))
-    if n < 2 or start_method() != "fork":
+    ctx = worker_context()
+    if n < 2 or ctx.get_start_method() != "fork":
         return [_render_one(job, out) for job in jobs]
-    import multiprocessing
-    from concurrent.futures import ProcessPoolExecutor
-
-    with ProcessPoolExecutor(max_workers=n, mp_context=multiprocessing.get_context("fork")) as pool:
+    with ProcessPoolExecutor(max_workers=n, mp_context=ctx) as pool:
         futures = [pool.submit(_render_one, job, out) for job in jobs]
         return [f.result() for f in futures]
 

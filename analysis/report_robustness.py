@@ -13,7 +13,7 @@ import pandas as pd
 
 from analysis import figures
 
-__all__ = ["fig_robustness", "robustness_section", "recorded_body_text", "adaptive_robustness_text"]
+__all__ = ["fig_robustness", "robustness_figure", "robustness_section", "recorded_body_text", "adaptive_robustness_text"]
 
 _BODY_TEXT = {"rajagopal2023": "the 40-muscle OpenSim leg (rajagopal2023)", "nine-muscle": "the perturbed nine-muscle planner model"}
 
@@ -72,13 +72,9 @@ def robustness_figure(fa) -> "figures.FigureJob | None":
     return figures.FigureJob("fig_robustness", fig_robustness, (getattr(fa, "robustness_curves", []) or [],))
 
 
-#: ``robustness_section(figure_files=...)`` default: the section draws its figure itself.
-_DRAW_HERE: Any = object()
-
-
-def robustness_section(fa, out: Path, figure_files: "list[str] | None" = _DRAW_HERE) -> str:
-    """The HTML of the section (writes ``robustness.csv``, and ``fig_robustness.png`` unless
-    ``figure_files`` gives the files :func:`robustness_figure`'s job wrote (None: no figure))."""
+def robustness_section(fa, out: Path, figure_files: "list[str] | None") -> str:
+    """The HTML of the section (writes ``robustness.csv`` into ``out``); ``figure_files`` are the
+    files :func:`robustness_figure`'s job wrote (None: no figure)."""
     esc = html.escape
     doc = fa.document
     rows = doc.get("robustness") or []
@@ -99,8 +95,6 @@ def robustness_section(fa, out: Path, figure_files: "list[str] | None" = _DRAW_H
         "1 − RMSD(plan) / RMSD(constant torque) of the true RF force about its own mean over the range; 1 is a perfectly "
         "flat force under the plan, 0 no better than constant torque, below 0 worse.</p>"
     )
-    if figure_files is _DRAW_HERE:
-        figure_files = figures.render([robustness_figure(fa)], out)[0]
     if figure_files:
         png = next(f for f in figure_files if f.endswith(".png"))
         parts.append(

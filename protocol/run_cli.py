@@ -256,7 +256,9 @@ def run_cohort(configs: list["SessionConfig"], jobs: int, *, overwrite: bool = F
     interrupted (a session being written closes its file cleanly, without its end: ``--resume``
     continues it), and what was recorded is printed before ``KeyboardInterrupt`` propagates.
     """
-    from protocol.session.run import run_session
+    # Imported here, not only in the workers: forked workers then start with the session program,
+    # the simulators and scipy already imported.
+    import protocol.session.run  # noqa: F401
 
     if jobs < 1:
         raise IsotonicError("--jobs must be at least 1")

@@ -89,42 +89,6 @@ def _upsample(values: np.ndarray, in_fs_hz: float, n_out: int, out_fs_hz: float,
 
 
 @njit(cache=True)
-def _interp_amplitude(t_out, t_in, values, nonlinearity, out):
-    """``amplitude_of_activation(np.interp(t_out, t_in, values), nonlinearity)`` in one pass, the
-    same numbers: numpy's interpolation rule (slope of the segment, the knot's value where a time
-    falls on a knot, the end values outside) for increasing ``t_out`` and ``t_in``, and np.clip's
-    rule (NaN kept; a value equal to a bound kept, -0.0 too)."""
-    m = t_in.shape[0]
-    last = m - 1
-    denominator = 1.0 + nonlinearity
-    j = 0
-    for k in range(t_out.shape[0]):
-        x = t_out[k]
-        if np.isnan(x):
-            u = x
-        elif x < t_in[0]:
-            u = values[0]
-        elif x > t_in[last]:
-            u = values[last]
-        else:
-            while j < last and t_in[j + 1] <= x:
-                j += 1
-            if j == last or t_in[j] == x:
-                u = values[j]
-            else:
-                slope = (values[j + 1] - values[j]) / (t_in[j + 1] - t_in[j])
-                u = slope * (x - t_in[j]) + values[j]
-                if np.isnan(u):
-                    u = slope * (x - t_in[j + 1]) + values[j + 1]
-                    if np.isnan(u) and values[j] == values[j + 1]:
-                        u = values[j]
-        if not np.isnan(u):  # np.clip(u, 0, 1) (which keeps -0.0)
-            u = u if u >= 0.0 else 0.0
-            u = u if u <= 1.0 else 1.0
-        out[k] = u * (1.0 + nonlinearity * u * u) / denominator
-
-
-@njit(cache=True)
 def _between(v0, v1, t0, t1, x):
     """np.interp inside the segment [t0, t1) (x not on the knot t0), NaN handling included."""
     slope = (v1 - v0) / (t1 - t0)
@@ -143,6 +107,30 @@ def _amplitude_at(u, nonlinearity, denominator):
         u = u if u >= 0.0 else 0.0
         u = u if u <= 1.0 else 1.0
     return u * (1.0 + nonlinearity * u * u) / denominator
+
+
+@njit(cache=True)
+def _interp_amplitude(t_out, t_in, values, nonlinearity, out):
+    """``amplitude_of_activation(np.interp(t_out, t_in, values), nonlinearity)`` in one pass, the
+    same numbers: numpy's interpolation rule (slope of the segment, the knot's value where a time
+    falls on a knot, the end values outside) for increasing ``t_out`` and ``t_in``, and np.clip's
+    rule (NaN kept; a value equal to a bound kept, -0.0 too)."""
+    last = t_in.shape[0] - 1
+    denominator = 1.0 + nonlinearity
+    j = 0
+    for k in range(t_out.shape[0]):
+        x = t_out[k]
+        if np.isnan(x):
+            u = x
+        elif x < t_in[0]:
+            u = values[0]
+        elif x > t_in[last]:
+            u = values[last]
+        else:
+            while j < last and t_in[j + 1] <= x:
+                j += 1
+            u = values[j] if j == last or t_in[j] == x else _between(values[j], values[j + 1], t_in[j], t_in[j + 1], x)
+        out[k] = _amplitude_at(u, nonlinearity, denominator)
 
 
 @njit(cache=True)
