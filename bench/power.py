@@ -3,7 +3,8 @@
     python bench/power.py [--subjects 4] [--seed 9] [--acceptance]
 
 In this process, one core, the full protocol (practice, MVC, 7 sets of 10 repetitions, rests drawn
-2-3 min), after one warm-up subject (numba compiles, TOMLs load):
+2-3 min), each path after a warm-up subject of its own (numba compiles, TOMLs load, the writer's
+and reader's first use), so that neither is charged a one-off cost:
 
 - ours: ``protocol.virtual.virtual_subject`` (simulate, record into ``sessions.memory``, analyse),
   seconds per virtual subject, with the nine-muscle body and, where sessions take a ``body``, the
@@ -96,6 +97,7 @@ def main() -> None:
         result["virtual_s_per_subject_rajagopal2023"] = None
         result["rajagopal2023_note"] = "sessions take no body choice in this build"
     with tempfile.TemporaryDirectory() as tmp:
+        _peer(_specs(args.seed, 1, "nine-muscle", first=90), Path(tmp))  # warm-up: the file path's first use
         peer, peer_cpu = _peer(_specs(args.seed, args.subjects, "nine-muscle"), Path(tmp))
     result.update(peer_run_record_analyse_s_per_subject=peer, peer_run_record_analyse_cpu_s_per_subject=peer_cpu,
                   speedup_vs_run_record_analyse=peer / ours, speedup_cpu_vs_run_record_analyse=peer_cpu / ours_cpu)

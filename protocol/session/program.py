@@ -301,11 +301,23 @@ def build_program(config: SessionConfig) -> SessionProgram:
                           tuple(session_blocks(the_plan, schedule, settings)))
 
 
+# plan_digest's results by plan identity (a plan is a frozen value): a sweep's virtual subjects
+# share one plan object (protocol.virtual), and its canonical JSON costs ~6 ms a session.
+_PLAN_DIGESTS: dict[int, tuple[Plan, str]] = {}
+
+
 def plan_digest(the_plan: Plan) -> str:
     """SHA-256 of the plan's canonical JSON: what ``--plan`` contributes to a session."""
     import hashlib
 
-    return hashlib.sha256(json.dumps(the_plan.to_dict(), sort_keys=True, default=float).encode()).hexdigest()
+    hit = _PLAN_DIGESTS.get(id(the_plan))
+    if hit is not None and hit[0] is the_plan:
+        return hit[1]
+    digest = hashlib.sha256(json.dumps(the_plan.to_dict(), sort_keys=True, default=float).encode()).hexdigest()
+    if len(_PLAN_DIGESTS) >= 8:  # a few plans at a time (the entries keep their plans alive)
+        _PLAN_DIGESTS.clear()
+    _PLAN_DIGESTS[id(the_plan)] = (the_plan, digest)
+    return digest
 
 
 def session_metadata(program: SessionProgram, *, backend: str, emg_fs_hz: float, device_rate_hz: float) -> dict[str, dict[str, Any]]:
