@@ -15,6 +15,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
 from subjects.model import LegModel
 
@@ -118,18 +119,40 @@ def gravity_torques(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_do
         hip value pulls the hip into extension, a positive knee value into flexion). The muscles must
         supply ``-g`` when nothing else acts.
     """
-    pose = leg_pose(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+    # torque (TABLE III sign) = -z = m g (x_com - x_joint): only the horizontal coordinates of the
+    # :func:`leg_pose` points count, so only the sines of its angles are taken (not the cosines, nor
+    # the foot's own direction), and :func:`_gravity_from_sines` does its arithmetic in one pass.
+    h, k, a = _angles(hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
     an = model.anthropometry
+    shank_angle = h - k
+    foot_angle = shank_angle + np.pi / 2 + a
+    sin_thigh, sin_shank = np.sin(h), np.sin(shank_angle)
+    sin_foot_com = np.sin(foot_angle - np.deg2rad(an.foot_com_angle_deg))
     g = an.gravity_m_per_s2
-    # torque (TABLE III sign) = -z = m g (x_com - x_joint)
     w_thigh, w_shank, w_foot = an.thigh_mass_kg * g, an.shank_mass_kg * g, an.foot_mass_kg * g
-    x = lambda p: p[..., 0]  # noqa: E731
-    tau_ankle = w_foot * (x(pose.foot_com) - x(pose.ankle))
-    tau_knee = w_shank * (x(pose.shank_com) - x(pose.knee)) + w_foot * (x(pose.foot_com) - x(pose.knee))
-    tau_hip = (
-        w_thigh * x(pose.thigh_com) + w_shank * x(pose.shank_com) + w_foot * x(pose.foot_com) - (w_thigh + w_shank + w_foot) * x(pose.hip)
-    )
-    return np.stack([tau_hip, tau_knee, tau_ankle], axis=-1)
+    shape = np.shape(sin_thigh)
+    out = np.empty(shape + (3,))
+    flat = lambda x: np.ascontiguousarray(x, dtype=float).reshape(-1)  # noqa: E731
+    _gravity_from_sines(flat(sin_thigh), flat(sin_shank), flat(sin_foot_com), an.thigh_length_m, an.thigh_com_m, an.shank_length_m,
+                        an.shank_com_m, an.foot_com_m, w_thigh, w_shank, w_foot, w_thigh + w_shank + w_foot, out.reshape(-1, 3))
+    return out
+
+
+@njit(cache=True)
+def _gravity_from_sines(sin_thigh, sin_shank, sin_foot_com, thigh_length, thigh_com, shank_length, shank_com, foot_com,
+                        w_thigh, w_shank, w_foot, w_all, out):
+    """:func:`gravity_torques` of the segments' sines, sample by sample: the element-wise operations
+    of :func:`leg_pose`'s horizontal coordinates (the hip at 0) and of the torques, in their order."""
+    for t in range(sin_thigh.shape[0]):
+        hip = 0.0
+        knee = hip + thigh_length * sin_thigh[t]
+        ankle = knee + shank_length * sin_shank[t]
+        thigh_c = hip + thigh_com * sin_thigh[t]
+        shank_c = knee + shank_com * sin_shank[t]
+        foot_c = ankle + foot_com * sin_foot_com[t]
+        out[t, 0] = w_thigh * thigh_c + w_shank * shank_c + w_foot * foot_c - w_all * hip
+        out[t, 1] = w_shank * (shank_c - knee) + w_foot * (foot_c - knee)
+        out[t, 2] = w_foot * (foot_c - ankle)
 
 
 def shank_force_torques(pose: "LegPose | ShankPose", point: np.ndarray, force_dir: np.ndarray) -> np.ndarray:

@@ -90,3 +90,28 @@ def test_leg_pose_and_shank_pose_equal_the_previous_formula_bit_for_bit(nominal_
     shank = shank_pose(nominal_model, *args)
     for name in ("hip", "knee", "shank_dir"):
         assert getattr(shank, name).tobytes() == ref[name].tobytes(), name
+
+
+@pytest.mark.parametrize("shape", ["scalar", "vector", "broadcast"])
+def test_gravity_torques_equal_the_leg_pose_formula_bit_for_bit(nominal_model, shape):
+    """gravity_torques takes only the sines and fuses the arithmetic: the numbers of the formula on
+    the full leg_pose it replaced."""
+    rng = np.random.default_rng(1)
+    if shape == "scalar":
+        args = (92.0, 37.5, -4.0)
+    elif shape == "vector":
+        args = tuple(rng.uniform(lo, hi, 5000) for lo, hi in ((-20, 120), (-10, 140), (-40, 40)))
+    else:
+        args = (rng.uniform(70, 110, (40, 1)), rng.uniform(0, 120, 30), 3.0)
+    pose = leg_pose(nominal_model, *args)
+    an = nominal_model.anthropometry
+    g = an.gravity_m_per_s2
+    w_thigh, w_shank, w_foot = an.thigh_mass_kg * g, an.shank_mass_kg * g, an.foot_mass_kg * g
+    x = lambda p: p[..., 0]  # noqa: E731
+    tau_ankle = w_foot * (x(pose.foot_com) - x(pose.ankle))
+    tau_knee = w_shank * (x(pose.shank_com) - x(pose.knee)) + w_foot * (x(pose.foot_com) - x(pose.knee))
+    tau_hip = (w_thigh * x(pose.thigh_com) + w_shank * x(pose.shank_com) + w_foot * x(pose.foot_com)
+               - (w_thigh + w_shank + w_foot) * x(pose.hip))
+    ref = np.stack([tau_hip, tau_knee, tau_ankle], axis=-1)
+    out = gravity_torques(nominal_model, *args)
+    assert out.shape == ref.shape and out.tobytes() == ref.tobytes()
