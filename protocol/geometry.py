@@ -8,15 +8,17 @@ resists it, as in the paper's Fig. 10. The rod extends as the knee extends.
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from importlib import resources
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
+from numba import njit
 
 from subjects.errors import IsotonicError
-from subjects.leg import SeatSupport, shank_force_torques, shank_pose
+from subjects.leg import SeatSupport, ShankPose, shank_pose
 from subjects.model import LegModel
 from subjects.fields import Quantity, Schema, check_document
 from subjects.tomlfile import get_number, get_value, read_toml
@@ -71,6 +73,8 @@ class CylinderKinematics:
         III signs). ``torque_per_N[..., 1]`` is negative: a push extends the knee.
     dlength_dknee_m_per_deg : ndarray
         d(length)/d(knee flexion); the rod velocity is this times the knee angular velocity.
+    pose : ShankPose or None
+        The posed leg (its sines serve :func:`subjects.leg.gravity_torques` at the same postures).
     """
 
     length_m: np.ndarray
@@ -78,6 +82,8 @@ class CylinderKinematics:
     direction: np.ndarray
     torque_per_N: np.ndarray
     dlength_dknee_m_per_deg: np.ndarray
+    #: The posed leg these were computed at (:func:`subjects.leg.shank_pose`), for reuse.
+    pose: ShankPose | None = None
 
     @property
     def knee_moment_arm_m(self) -> np.ndarray:
@@ -178,8 +184,64 @@ def rod_position_at_pose_m(geometry: DeviceGeometry, model: LegModel, pose, *, s
     """``cylinder_kinematics(...).rod_position_m`` (the same numbers) for postures already posed
     with :func:`subjects.leg.shank_pose` (or ``leg_pose``): a search over mounts (``protocol.fitting``) poses the leg
     once and moves only the device."""
-    span = rod_eye_m(geometry, pose) - chair_pivot_m(geometry, model, seated_hip_flexion_deg)
-    return np.linalg.norm(span, axis=-1) - geometry.retracted_length_m
+    pivot = chair_pivot_m(geometry, model, seated_hip_flexion_deg)
+    knee, shank_dir, shape = _pairs(pose.knee), _pairs(pose.shank_dir), np.shape(pose.knee)[:-1]
+    out = np.empty(knee.shape[0])
+    _rod_positions(knee, shank_dir, geometry.shank_attach_m, geometry.shank_attach_offset_m, float(pivot[0]), float(pivot[1]),
+                   geometry.retracted_length_m, out)
+    return out.reshape(shape) if shape else out[0]
+
+
+def _pairs(a) -> np.ndarray:
+    """Points or vectors (..., 2) as a contiguous (N, 2) array for the compiled kernels."""
+    return np.ascontiguousarray(a, dtype=float).reshape(-1, 2)
+
+
+# The two kernels below do, sample by sample, the element-wise operations of the array expressions
+# they replace (:func:`rod_eye_m`, the span to the pivot, ``np.linalg.norm``'s ``sqrt(x*x + y*y)``,
+# :func:`subjects.leg.shank_force_torques`), in their order: the same numbers, without some twenty
+# temporary (T, 2) arrays and numpy's slow reductions over an axis of two.
+
+
+@njit(cache=True)
+def _rod_positions(knee, shank_dir, attach, offset, pivot_x, pivot_y, retracted, out):
+    """``norm(rod_eye_m - pivot) - retracted`` per sample."""
+    for t in range(knee.shape[0]):
+        sx, sy = shank_dir[t, 0], shank_dir[t, 1]
+        span_x = knee[t, 0] + attach * sx + offset * -sy - pivot_x
+        span_y = knee[t, 1] + attach * sy + offset * sx - pivot_y
+        out[t] = math.sqrt(span_x * span_x + span_y * span_y) - retracted
+
+
+@njit(cache=True)
+def _cylinder_at_pose(knee, shank_dir, attach, offset, pivot_x, pivot_y, retracted, length, rod, direction, torque, dlength):
+    """:func:`cylinder_kinematics`' arrays per sample (the hip joint at the origin)."""
+    per_deg = np.pi / 180.0
+    for t in range(knee.shape[0]):
+        kx, ky = knee[t, 0], knee[t, 1]
+        sx, sy = shank_dir[t, 0], shank_dir[t, 1]
+        eye_x = kx + attach * sx + offset * -sy
+        eye_y = ky + attach * sy + offset * sx
+        span_x = eye_x - pivot_x
+        span_y = eye_y - pivot_y
+        n = math.sqrt(span_x * span_x + span_y * span_y)
+        dx = span_x / n
+        dy = span_y / n
+        length[t] = n
+        rod[t] = n - retracted
+        direction[t, 0] = dx
+        direction[t, 1] = dy
+        # shank_force_torques: minus the z-moment of the unit force at the eye about the hip (the
+        # origin) and about the knee.
+        hx = eye_x - 0.0
+        hy = eye_y - 0.0
+        torque[t, 0] = -(hx * dy - hy * dx)
+        rx = eye_x - kx
+        ry = eye_y - ky
+        torque[t, 1] = -(rx * dy - ry * dx)
+        torque[t, 2] = 0.0
+        # The rod eye's velocity per radian of flexion is the clockwise perpendicular (ry, -rx) of r.
+        dlength[t] = (ry * dx + -rx * dy) * per_deg
 
 
 def cylinder_kinematics(
@@ -190,37 +252,37 @@ def cylinder_kinematics(
     ankle_dorsiflexion_deg=None,
     *,
     seated_hip_flexion_deg: float | None = None,
+    pose: ShankPose | None = None,
 ) -> CylinderKinematics:
     """Cylinder length, direction and B(theta) column at the given postures (degrees, broadcastable).
 
     Hip and ankle default to the geometry's seated posture. The chair pivot stays where the device
     was fitted (:func:`chair_pivot_m` at ``seated_hip_flexion_deg``; default: the hip angle when a
     single one is given, else the geometry's), so a hip that drifts during a set moves the knee, not
-    the pivot.
+    the pivot. ``pose``: the postures already posed (:func:`subjects.leg.shank_pose` of the same
+    angles), so that a session poses each movement once for the fit, the device and the body.
     """
     hip = geometry.hip_flexion_deg if hip_flexion_deg is None else hip_flexion_deg
     ankle = geometry.ankle_dorsiflexion_deg if ankle_dorsiflexion_deg is None else ankle_dorsiflexion_deg
     if seated_hip_flexion_deg is None and np.ndim(hip) == 0:
         seated_hip_flexion_deg = float(hip)
     pivot = chair_pivot_m(geometry, model, seated_hip_flexion_deg)
-    knee = np.asarray(knee_flexion_deg, float)
-    pose = shank_pose(model, hip, knee, ankle)
-    eye = rod_eye_m(geometry, pose)
-    span = eye - pivot
-    length = np.linalg.norm(span, axis=-1)
-    direction = span / length[..., None]
-    torque = shank_force_torques(pose, eye, direction)
-    # d(length)/d(knee): the rod eye moves on a circle about the knee; per radian of flexion its
-    # velocity is the clockwise perpendicular of r (flexion turns the shank clockwise).
-    r = eye - pose.knee
-    d_eye = np.stack([r[..., 1], -r[..., 0]], axis=-1)
-    dlength = np.sum(d_eye * direction, axis=-1) * (np.pi / 180.0)
+    if pose is None:
+        pose = shank_pose(model, hip, np.asarray(knee_flexion_deg, float), ankle)
+    knee, shank_dir, shape = _pairs(pose.knee), _pairs(pose.shank_dir), np.shape(pose.knee)[:-1]
+    T = knee.shape[0]
+    length, rod, dlength = np.empty(T), np.empty(T), np.empty(T)
+    direction, torque = np.empty((T, 2)), np.empty((T, 3))
+    _cylinder_at_pose(knee, shank_dir, geometry.shank_attach_m, geometry.shank_attach_offset_m, float(pivot[0]), float(pivot[1]),
+                      geometry.retracted_length_m, length, rod, direction, torque, dlength)
+    per_sample = (lambda a: a.reshape(shape)) if shape else (lambda a: a[0])  # noqa: E731
     return CylinderKinematics(
-        length_m=length,
-        rod_position_m=length - geometry.retracted_length_m,
-        direction=direction,
-        torque_per_N=torque,
-        dlength_dknee_m_per_deg=dlength,
+        length_m=per_sample(length),
+        rod_position_m=per_sample(rod),
+        direction=direction.reshape(shape + (2,)),
+        torque_per_N=torque.reshape(shape + (3,)),
+        dlength_dknee_m_per_deg=per_sample(dlength),
+        pose=pose,
     )
 
 

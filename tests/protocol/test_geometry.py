@@ -81,3 +81,46 @@ def test_rod_position_of_a_posed_leg_is_the_kinematics_rod_position(geometry, no
         ref = cylinder_kinematics(g, nominal_model, knee, hip, ankle, seated_hip_flexion_deg=93.0).rod_position_m
         for pose in (shank_pose(nominal_model, hip, knee, ankle), leg_pose(nominal_model, hip, knee, ankle)):
             assert rod_position_at_pose_m(g, nominal_model, pose, seated_hip_flexion_deg=93.0).tobytes() == ref.tobytes()
+
+
+def _previous_cylinder_kinematics(geometry, model, knee, hip, ankle, seated_hip_flexion_deg):
+    """cylinder_kinematics as array expressions (before its compiled kernel): the reference."""
+    from protocol.geometry import chair_pivot_m
+    from subjects.leg import shank_force_torques, shank_pose
+
+    pivot = chair_pivot_m(geometry, model, seated_hip_flexion_deg)
+    pose = shank_pose(model, hip, np.asarray(knee, float), ankle)
+    normal = np.stack([-pose.shank_dir[..., 1], pose.shank_dir[..., 0]], axis=-1)
+    eye = pose.knee + geometry.shank_attach_m * pose.shank_dir + geometry.shank_attach_offset_m * normal
+    span = eye - pivot
+    length = np.linalg.norm(span, axis=-1)
+    direction = span / length[..., None]
+    r = eye - pose.knee
+    dlength = np.sum(np.stack([r[..., 1], -r[..., 0]], axis=-1) * direction, axis=-1) * (np.pi / 180.0)
+    return dict(length_m=length, rod_position_m=length - geometry.retracted_length_m, direction=direction,
+                torque_per_N=shank_force_torques(pose, eye, direction), dlength_dknee_m_per_deg=dlength)
+
+
+@pytest.mark.parametrize("shape", ["scalar", "vector", "broadcast"])
+def test_cylinder_kinematics_kernel_equals_the_array_expressions_bit_for_bit(geometry, nominal_model, shape):
+    """The compiled kernels of cylinder_kinematics and rod_position_at_pose_m give the numbers of
+    the array expressions they replace, an offset cuff and a given pose included."""
+    from protocol.geometry import rod_position_at_pose_m
+    from subjects.leg import shank_pose
+
+    rng = np.random.default_rng(2)
+    if shape == "scalar":
+        knee, hip, ankle = 37.5, 92.0, -4.0
+    elif shape == "vector":
+        knee, hip, ankle = rng.uniform(-5, 120, 5000), rng.uniform(70, 110, 5000), rng.uniform(-10, 10, 5000)
+    else:
+        knee, hip, ankle = rng.uniform(0, 100, 30), rng.uniform(80, 100, (4, 1)), 3.0
+    for g in (geometry, dataclasses.replace(geometry, shank_attach_offset_m=0.031, pivot_from_knee_m=(0.55, -0.31))):
+        ref = _previous_cylinder_kinematics(g, nominal_model, knee, hip, ankle, 93.0)
+        for pose in (None, shank_pose(nominal_model, hip, knee, ankle)):
+            kin = cylinder_kinematics(g, nominal_model, knee, hip, ankle, seated_hip_flexion_deg=93.0, pose=pose)
+            for name, value in ref.items():
+                got = getattr(kin, name)
+                assert np.shape(got) == np.shape(value) and np.asarray(got).tobytes() == np.asarray(value).tobytes(), name
+        rod = rod_position_at_pose_m(g, nominal_model, shank_pose(nominal_model, hip, knee, ankle), seated_hip_flexion_deg=93.0)
+        assert np.shape(rod) == np.shape(ref["rod_position_m"]) and np.asarray(rod).tobytes() == np.asarray(ref["rod_position_m"]).tobytes()
