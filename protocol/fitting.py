@@ -115,6 +115,7 @@ def fit_device(
     stroke_m: float,
     limits: FitLimits = FitLimits(),
     who: str = "the subject",
+    poses: list | None = None,
 ) -> DeviceFit:
     """Fit cuff and pivot so the subject's whole movement keeps the rod inside the stroke.
 
@@ -130,6 +131,10 @@ def fit_device(
         The hip angle at which the device is fitted (the subject as seated).
     stroke_m : float
         Cylinder stroke (m).
+    poses : list of ShankPose, optional
+        The same postures already posed (:func:`subjects.leg.shank_pose` of ``subject_model``), in
+        stretches (one per movement) that concatenate to them: the final check over every sample
+        reads them instead of posing the leg again (a session poses each movement once).
 
     Raises
     ------
@@ -212,7 +217,11 @@ def fit_device(
                 ea *= 0.5
             side = 1
     fitted = placed(cuff, dx)
-    rmin, rmax = _rod_range(fitted, subject_model, shank_pose(subject_model, all_hip, all_knee, all_ankle), seated_hip_flexion_deg)
+    if poses is None:
+        rmin, rmax = _rod_range(fitted, subject_model, shank_pose(subject_model, all_hip, all_knee, all_ankle), seated_hip_flexion_deg)
+    else:  # the extremes over the stretches are those over their concatenation
+        ranges = [_rod_range(fitted, subject_model, p, seated_hip_flexion_deg) for p in poses]
+        rmin, rmax = min(r[0] for r in ranges), max(r[1] for r in ranges)
     if rmin < limits.margin_m - 1e-6 or rmax > stroke_m - limits.margin_m + 1e-6:
         raise DeviceFitError(f"the device cannot be fitted to {who}: the rod's travel {rmin * 100:.1f}-{rmax * 100:.1f} cm leaves the stroke's margin")
     return DeviceFit(fitted, cuff, fitted.pivot_from_knee_m, rmin, rmax, float(stroke_m), limits.margin_m)

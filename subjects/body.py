@@ -571,7 +571,8 @@ class Body:
         return out, pressed
 
     def respond(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, device_torques_Nm, state: BodyState, *,
-                fs_hz: float = 200.0, cocontraction_factor: np.ndarray | float | None = 1.0, dt_s: float = DEFAULT_DT_S) -> tuple[BodyResponse, BodyState]:
+                fs_hz: float = 200.0, cocontraction_factor: np.ndarray | float | None = 1.0, dt_s: float = DEFAULT_DT_S,
+                gravity_Nm: np.ndarray | None = None) -> tuple[BodyResponse, BodyState]:
         """The body's response over a stretch of samples (a set, a practice block) and the state after it.
 
         Parameters
@@ -586,13 +587,15 @@ class Body:
         cocontraction_factor : array_like, shape (T,), or float, or None
             Repetition (and set) factor of the co-contraction level
             (:func:`subjects.response.cocontraction_factors`); None: pure static optimisation.
+        gravity_Nm : ndarray, shape (T, 3), optional
+            :func:`subjects.leg.gravity_torques` at these postures when already known (:meth:`demand`).
         """
         hip = np.atleast_1d(np.asarray(hip_flexion_deg, float))
         knee = np.atleast_1d(np.asarray(knee_flexion_deg, float))
         ankle = np.atleast_1d(np.asarray(ankle_dorsiflexion_deg, float))
         T = hip.shape[0]
         dev = np.reshape(np.asarray(device_torques_Nm, float), (T, 3))
-        demand, pressed = self.demand(hip, knee, ankle, dev)
+        demand, pressed = self.demand(hip, knee, ankle, dev, gravity_Nm=gravity_Nm)
         geo = self.geometry(hip, knee, ankle, fs_hz=fs_hz)
         comp = self.compartment_of_muscles()
         factor = None if cocontraction_factor is None else np.broadcast_to(np.asarray(cocontraction_factor, float), (T,))

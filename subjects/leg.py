@@ -51,11 +51,13 @@ def _unit(angle_from_down_rad: np.ndarray) -> np.ndarray:
 @dataclass(frozen=True)
 class ShankPose:
     """The part of a :class:`LegPose` a device on the shank needs: ``hip``, ``knee`` (m) and
-    ``shank_dir``, shape (..., 2), the same numbers :func:`leg_pose` gives."""
+    ``shank_dir``, shape (..., 2), the same numbers :func:`leg_pose` gives; and ``thigh_dir``, whose
+    sines :func:`gravity_torques` reuses at the same postures."""
 
     hip: np.ndarray
     knee: np.ndarray
     shank_dir: np.ndarray
+    thigh_dir: np.ndarray
 
 
 def _angles(hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg):
@@ -77,8 +79,8 @@ def shank_pose(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsifl
     """:func:`leg_pose` without the foot and the centres of mass (what the device's kinematics
     use), for the same broadcast shape."""
     h, k, _ = _angles(hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
-    hip, knee, _, shank_dir = _thigh_and_shank(model, h, k)
-    return ShankPose(hip=hip, knee=knee, shank_dir=shank_dir)
+    hip, knee, thigh_dir, shank_dir = _thigh_and_shank(model, h, k)
+    return ShankPose(hip=hip, knee=knee, shank_dir=shank_dir, thigh_dir=thigh_dir)
 
 
 def leg_pose(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg) -> LegPose:
@@ -109,8 +111,13 @@ def _moment_z(point: np.ndarray, about: np.ndarray, force: np.ndarray) -> np.nda
     return r[..., 0] * force[..., 1] - r[..., 1] * force[..., 0]
 
 
-def gravity_torques(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg) -> np.ndarray:
+def gravity_torques(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, *,
+                    pose: "LegPose | ShankPose | None" = None) -> np.ndarray:
     """Gravity torque vector g(theta) of eq. (3).
+
+    ``pose``: these postures already posed for ``model`` (:func:`shank_pose` or :func:`leg_pose` of
+    the same angles, e.g. the device's cylinder kinematics): the thigh's and the shank's sines are
+    taken from its unit vectors instead of computed again (the same numbers).
 
     Returns
     -------
@@ -126,7 +133,14 @@ def gravity_torques(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_do
     an = model.anthropometry
     shank_angle = h - k
     foot_angle = shank_angle + np.pi / 2 + a
-    sin_thigh, sin_shank = np.sin(h), np.sin(shank_angle)
+    if pose is None:
+        sin_thigh, sin_shank = np.sin(h), np.sin(shank_angle)
+    else:  # _unit's first component is np.sin of the same angles
+        if np.shape(pose.thigh_dir)[:-1] != h.shape or np.shape(pose.shank_dir)[:-1] != h.shape:
+            from subjects.errors import IsotonicError
+
+            raise IsotonicError(f"the pose given to gravity_torques has shape {np.shape(pose.thigh_dir)[:-1]}, the angles {h.shape}")
+        sin_thigh, sin_shank = pose.thigh_dir[..., 0], pose.shank_dir[..., 0]
     sin_foot_com = np.sin(foot_angle - np.deg2rad(an.foot_com_angle_deg))
     g = an.gravity_m_per_s2
     w_thigh, w_shank, w_foot = an.thigh_mass_kg * g, an.shank_mass_kg * g, an.foot_mass_kg * g

@@ -45,6 +45,7 @@ from protocol.session.program import (
     write_window,
 )
 from subjects.errors import IsotonicError
+from subjects.leg import shank_pose
 
 @dataclass
 class SimulatedBlock:
@@ -209,15 +210,18 @@ class SimulatedSubject:
     def respond(self, movement, applied_force_N: np.ndarray, kinematics, t0_s: float) -> BlockResponse:
         """The subject's response to the force the device applied over one block (fatigue carries on)."""
         from subjects.emg import synthesize_emg
+        from subjects.leg import gravity_torques
         from subjects.response import cocontraction_factors
 
         s = self.subject
         device_torques = kinematics.torque_per_N * applied_force_N[:, None]
         factors = cocontraction_factors(s, self.streams["cocontraction"], movement.cycle_index)
-        resp, self.state = self.body.respond(
-            movement.hip_flexion_deg, movement.knee_flexion_deg, movement.ankle_dorsiflexion_deg, device_torques, self.state,
-            fs_hz=DEVICE_RATE_HZ, cocontraction_factor=factors,
-        )
+        hip, knee, ankle = movement.hip_flexion_deg, movement.knee_flexion_deg, movement.ankle_dorsiflexion_deg
+        # The leg's weight at the postures the device's kinematics posed (its sines, not again).
+        pose = getattr(kinematics, "pose", None)
+        gravity = None if pose is None else gravity_torques(self.body_model, hip, knee, ankle, pose=pose)
+        resp, self.state = self.body.respond(hip, knee, ankle, device_torques, self.state, fs_hz=DEVICE_RATE_HZ, cocontraction_factor=factors,
+                                             gravity_Nm=gravity)
         warnings = []
         if not np.all(resp.feasible):
             # The demand exceeds what the subject has left: it gives what it can (the forces closest
@@ -299,14 +303,18 @@ def simulate_session(config_or_program: SessionConfig | SessionProgram, progress
     subject = (body or SimulatedSubject)(config, program.model, program.geometry.support, target_muscle=program.plan.muscle)
     moving = [b for b in program.blocks if b.kind != "mvc"]
     movements = subject.movements(moving)
+    # Each movement's leg posed once: for the fit's final check, the device's kinematics and the
+    # leg's weight in the body's demand (their sines and cosines were taken three times).
+    poses = [shank_pose(subject.body_model, m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg) for m in movements]
     personalized = config.planning == "personalized"
-    fitted = fit_subject(program, subject, movements)
+    fitted = fit_subject(program, subject, movements, poses)
     noise = _device_noise(config, len(moving))
     # Nominal planning: every block with the cylinder in one batch. Personalised: the blocks before
     # the MVC trial now, the sets once the MVC has been measured and the sets planned.
     first = [i for i, b in enumerate(moving) if not (personalized and b.kind == "set")]
     device = _simulate_device_blocks(program, subject.body_model, subject.seated_hip_flexion_deg, [moving[i] for i in first],
-                                     [movements[i] for i in first], [noise[i] for i in first], geometry=fitted) if first else []
+                                     [movements[i] for i in first], [noise[i] for i in first], geometry=fitted,
+                                     poses=[poses[i] for i in first]) if first else []
     by_key = {moving[i].key: (movements[i], dev) for i, dev in zip(first, device)}
     personal_plan = planning = None
     skipped: set[str] = set()
@@ -339,7 +347,7 @@ def simulate_session(config_or_program: SessionConfig | SessionProgram, progress
                 by_spec = {b.key: b for b in specs[k:]}
                 dev_sets = _simulate_device_blocks(program, subject.body_model, subject.seated_hip_flexion_deg,
                                                    [by_spec[b.key] for _, b in sets], [movements[i] for i, _ in sets],
-                                                   [noise[i] for i, _ in sets], geometry=fitted) if sets else []
+                                                   [noise[i] for i, _ in sets], geometry=fitted, poses=[poses[i] for i, _ in sets]) if sets else []
                 by_key.update({b.key: (movements[i], dev) for (i, b), dev in zip(sets, dev_sets)})
             if adaptive:
                 from protocol.session.adapt import make_adapters, mvc_reference_from_raw
@@ -407,9 +415,10 @@ def _simulate_adaptive(program: SessionProgram, subject, spec: BlockSpec, moving
     return block, resp
 
 
-def fit_subject(program: SessionProgram, subject, movements):
+def fit_subject(program: SessionProgram, subject, movements, poses=None):
     """Fit the device to the subject over its whole movement (:func:`protocol.fitting.fit_device`);
     the subject keeps the fit (``device_fit``) for the metadata. Returns the fitted geometry.
+    ``poses``: each movement's :func:`subjects.leg.shank_pose` (the subject's model), if known.
 
     Raises :class:`protocol.fitting.DeviceFitError` when the subject cannot be fitted."""
     from protocol.fitting import fit_device, load_fit_limits
@@ -420,7 +429,7 @@ def fit_subject(program: SessionProgram, subject, movements):
     fit = fit_device(program.geometry, program.model, subject.body_model, cat("knee_flexion_deg"), cat("hip_flexion_deg"),
                      cat("ankle_dorsiflexion_deg"), seated_hip_flexion_deg=subject.seated_hip_flexion_deg,
                      stroke_m=program.pneumatics.stroke_m, limits=load_fit_limits(program.config.geometry_path),
-                     who=program.subject_label)
+                     who=program.subject_label, poses=poses)
     if hasattr(subject, "device_fit"):
         subject.device_fit = fit
     return fit.geometry
@@ -510,11 +519,12 @@ def _plan_after_mvc(program: SessionProgram, subject, mvc_dev: Optional[dict], r
 
 
 def _simulate_device_blocks(program: SessionProgram, subject_model, seated_hip_deg, blocks: list[BlockSpec], movements, noise=None,
-                            geometry=None, reference=None, noise_seeds=None):
+                            geometry=None, reference=None, noise_seeds=None, poses=None):
     """Run the closed loop for every block with the cylinder at once (B = blocks), each padded to the
     longest by holding its last posture; ``noise``: one Generator per block (default: the session's,
     :func:`_device_noise`, or from ``noise_seeds``, the blocks' seed sequences); ``geometry`` is the
-    device as fitted to the subject (default the program's). Returns per block (columns, subject's
+    device as fitted to the subject (default the program's); ``poses`` the movements' legs already
+    posed (:func:`subjects.leg.shank_pose`, ``subject_model``). Returns per block (columns, subject's
     cylinder kinematics).
 
     ``reference`` (measured knee (B, T) -> force (B, T)) replaces the blocks' polynomials (adaptive
@@ -531,7 +541,7 @@ def _simulate_device_blocks(program: SessionProgram, subject_model, seated_hip_d
     for b, mov in enumerate(movements):
         kin = cylinder_kinematics(
             program.geometry if geometry is None else geometry, subject_model, mov.knee_flexion_deg, mov.hip_flexion_deg, mov.ankle_dorsiflexion_deg,
-            seated_hip_flexion_deg=seated_hip_deg,
+            seated_hip_flexion_deg=seated_hip_deg, pose=None if poses is None else poses[b],
         )
         x = kin.rod_position_m
         if np.any(x < 0) or np.any(x > pneumatics.stroke_m):

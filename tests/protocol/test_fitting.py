@@ -89,3 +89,19 @@ def test_run_exits_1_with_the_reason(tmp_path, capsys):
     assert exc.value.code == 1
     err = capsys.readouterr().err
     assert err.startswith("error:") and "cannot be fitted" in err
+
+
+def test_posed_stretches_give_the_same_fit(tmp_path):
+    """fit_device's final check on the movements already posed (poses=, one ShankPose per movement,
+    as simulate_session passes them) gives the fit of posing their concatenation, bit for bit."""
+    from protocol.session.simulated import SimulatedSubject
+    from subjects.leg import shank_pose
+
+    program = _program(tmp_path, 9, 1)
+    subject = SimulatedSubject(program.config, program.model, program.geometry.support, target_muscle=program.plan.muscle)
+    movements = subject.movements([b for b in program.blocks if b.kind != "mvc"])
+    cat = lambda name: np.concatenate([getattr(m, name) for m in movements])  # noqa: E731
+    poses = [shank_pose(subject.body_model, m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg) for m in movements]
+    kw = dict(seated_hip_flexion_deg=subject.seated_hip_flexion_deg, stroke_m=program.pneumatics.stroke_m)
+    args = (program.geometry, program.model, subject.body_model, cat("knee_flexion_deg"), cat("hip_flexion_deg"), cat("ankle_dorsiflexion_deg"))
+    assert fit_device(*args, poses=poses, **kw) == fit_device(*args, **kw)

@@ -88,7 +88,7 @@ def test_leg_pose_and_shank_pose_equal_the_previous_formula_bit_for_bit(nominal_
     for name, value in ref.items():
         assert getattr(pose, name).tobytes() == value.tobytes(), name
     shank = shank_pose(nominal_model, *args)
-    for name in ("hip", "knee", "shank_dir"):
+    for name in ("hip", "knee", "shank_dir", "thigh_dir"):
         assert getattr(shank, name).tobytes() == ref[name].tobytes(), name
 
 
@@ -115,3 +115,8 @@ def test_gravity_torques_equal_the_leg_pose_formula_bit_for_bit(nominal_model, s
     ref = np.stack([tau_hip, tau_knee, tau_ankle], axis=-1)
     out = gravity_torques(nominal_model, *args)
     assert out.shape == ref.shape and out.tobytes() == ref.tobytes()
+    # The sines taken from a pose of the same postures (the device's kinematics) give the same numbers.
+    from subjects.leg import shank_pose
+
+    for pose in (shank_pose(nominal_model, *args), pose):
+        assert gravity_torques(nominal_model, *args, pose=pose).tobytes() == ref.tobytes()
