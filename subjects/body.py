@@ -306,18 +306,31 @@ def _add_pattern(forces, level, pattern, f_avail, new_forces, activation):
 
 
 @njit(cache=True)
-def _opensim_rows(A3, A):
-    """TABLE III moment arms (T, 3, n) in OpenSim rows (T, 5, n), in one pass: hip flexion
-    ``-A3[:, 0]`` (TABLE III: + hip extensor), adduction and rotation 0, knee ``A3[:, 1]`` (+ knee
-    flexor in both), ankle dorsiflexion ``-A3[:, 2]`` (TABLE III: + plantarflexor)."""
-    T, _, n = A3.shape
+def _opensim_rows_of_terms(values, joints, muscles, scale, scaled, A):
+    """TABLE III moment arms in OpenSim rows (T, 5, n) from the terms of
+    :func:`subjects.moment_arms.moment_arm_terms` ((m, T), unscaled), in one pass: the numbers of
+    :func:`subjects.moment_arms.moment_arms` (each element, the zeros too, times ``scale`` where
+    ``scaled``) put in OpenSim rows: hip flexion ``-A3[:, 0]`` (TABLE III: + hip extensor; -0.0
+    where zero), adduction and rotation 0, knee ``A3[:, 1]`` (+ knee flexor in both), ankle
+    dorsiflexion ``-A3[:, 2]`` (TABLE III: + plantarflexor)."""
+    T, _, n = A.shape
+    zero = 0.0 * scale if scaled else 0.0
     for t in range(T):
         for i in range(n):
-            A[t, 0, i] = -A3[t, 0, i]
+            A[t, 0, i] = -zero
             A[t, 1, i] = 0.0
             A[t, 2, i] = 0.0
-            A[t, 3, i] = A3[t, 1, i]
-            A[t, 4, i] = -A3[t, 2, i]
+            A[t, 3, i] = zero
+            A[t, 4, i] = -zero
+        for q in range(values.shape[0]):
+            v = values[q, t] * scale if scaled else values[q, t]
+            j = joints[q]
+            if j == 0:
+                A[t, 0, muscles[q]] = -v
+            elif j == 1:
+                A[t, 3, muscles[q]] = v
+            else:
+                A[t, 4, muscles[q]] = -v
 
 
 def _block_mean(values: np.ndarray, fs_hz: float, dt_s: float) -> np.ndarray:
@@ -838,14 +851,17 @@ class NineMuscleBody(Body):
         return tuple(m.group for m in self.subject.model.muscles)
 
     def geometry(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, *, fs_hz: float | None = None) -> Geometry:
-        from subjects.moment_arms import moment_arms
+        from subjects.moment_arms import moment_arm_terms
 
-        A3 = np.atleast_3d(moment_arms(self.subject.model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg))
-        if A3.ndim == 2:
-            A3 = A3[None]
-        T, _, n = A3.shape
+        # TABLE III's terms placed straight into the OpenSim rows (postures (T,)): moment_arms'
+        # zeroed (T, 3, n) array, its scaling pass and the copy into OpenSim rows are not made.
+        model = self.subject.model
+        values, joints, muscles = moment_arm_terms(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+        values = values.reshape(values.shape[0], -1)
+        T, n = values.shape[1], len(model.muscles)
         A = np.empty((T, 5, n))
-        _opensim_rows(A3, A)
+        scale = float(model.moment_arm_scale)
+        _opensim_rows_of_terms(values, joints, muscles, scale, scale != 1.0, A)
         return Geometry(moment_arms_m=A, max_active_force_N=np.broadcast_to(self.subject.f_max_N, (T, n)).copy(), passive_force_N=np.zeros((T, n)))
 
     def _recruit(self, geo: Geometry, demand: np.ndarray, cap: np.ndarray, factor, load=None):

@@ -87,6 +87,29 @@ def moment_arms(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsif
     return out
 
 
+def moment_arm_terms(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, *,
+                     check: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The elements of A(theta) that TABLE III defines, term by term, for a caller that places them
+    itself (:class:`subjects.body.NineMuscleBody` writes them straight into its OpenSim rows).
+
+    Returns
+    -------
+    values : ndarray, shape (m, ...)
+        Each term at the postures (m, TABLE III signs), *before* ``model.moment_arm_scale``: the
+        numbers :func:`moment_arms` places before it scales.
+    joints, muscles : ndarray of int, shape (m,)
+        Each term's row (``JOINTS``) and column (TABLE I order) in :func:`moment_arms`.
+    """
+    if check:
+        check_posture(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+    theta = table3_angles_rad(hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+    names = model.muscle_names
+    joints = np.array([JOINTS.index(t.joint) for t in model.moment_arms], np.int64)
+    muscles = np.array([names.index(t.muscle) for t in model.moment_arms], np.int64)
+    values = np.stack([_evaluate(t.form, t.params, theta[..., j]) for t, j in zip(model.moment_arms, joints)])
+    return values, joints, muscles
+
+
 def structural_mask(model: LegModel) -> np.ndarray:
     """Boolean (3, 9): which elements of A(theta) TABLE III defines (the rest are zero everywhere)."""
     mask = np.zeros((3, len(model.muscles)), bool)

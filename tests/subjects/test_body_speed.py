@@ -546,3 +546,21 @@ def test_nine_muscle_geometry_and_recruitment_equal_the_previous_code(movement):
         old = _previous_nine_muscle_recruit(body, geo, demand, cap, factors)
         for a, b in zip(new, old):
             assert _bits_equal(a, b)
+
+
+@pytest.mark.parametrize("scale", [1.0, 1.07])
+def test_nine_muscle_geometry_from_the_terms_equals_moment_arms_in_opensim_rows(scale, movement):
+    """NineMuscleBody.geometry writes TABLE III's terms straight into the OpenSim rows: the numbers
+    of moment_arms (scaled where the scale is not 1) with its rows moved and signed as before."""
+    import dataclasses
+
+    from subjects.moment_arms import moment_arms
+
+    subject = dataclasses.replace(SUBJECT, model=SUBJECT.model.replace(moment_arm_scale=scale))
+    body = make_body(subject, "nine-muscle")
+    m = movement
+    A3 = moment_arms(subject.model, m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg)
+    ref = np.empty((A3.shape[0], 5, A3.shape[2]))
+    ref[:, 0], ref[:, 1], ref[:, 2], ref[:, 3], ref[:, 4] = -A3[:, 0], 0.0, 0.0, A3[:, 1], -A3[:, 2]
+    got = body.geometry(m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg).moment_arms_m
+    assert _bits_equal(got, ref)
