@@ -419,6 +419,10 @@ class Geometry:
     max_active_force_N: np.ndarray  # (T, n): fresh force at full activation (f-l, f-v, pennation)
     passive_force_N: np.ndarray  # (T, n)
     clipped_samples: int = 0
+    #: Rows of ``moment_arms_m`` (:data:`COORDINATES`) that are zero at every posture because the
+    #: body has no moment arms about them (written so), e.g. the nine-muscle model's hip adduction
+    #: and rotation: the recruitment leaves them out without looking (solve_recruitment_rows).
+    zero_coordinates: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -645,8 +649,12 @@ class Body:
         A = geo.moment_arms_m
         F_act = cap * geo.max_active_force_N
         rows = list(_SOLVER_ROWS)
-        M, b, lower, ineq = self.recruitment_problem(geo, demand, cap, factor, load)
-        rec = solve_recruitment(M, b, lower, inequality=ineq)
+        if factor is None and geo.zero_coordinates:
+            rec, b = self._solve_given_rows(geo, demand, F_act)
+            lower, ineq = None, self.support == "contact"
+        else:
+            M, b, lower, ineq = self.recruitment_problem(geo, demand, cap, factor, load)
+            rec = solve_recruitment(M, b, lower, inequality=ineq)
         x = rec.activation
         # M x - b: the solver's residual (its inequality row is max(0, .) where inactive, and the max
         # below covers the active samples too), recomputed only where some samples were solved again.
@@ -669,6 +677,24 @@ class Body:
             res[:, 0] = np.maximum(res[:, 0], 0.0)
         moments = np.einsum("tji,ti->tj", A, forces)
         return forces, x, feas, moments, res[:, [0, 3, 4]]
+
+    def _solve_given_rows(self, geo: Geometry, demand: np.ndarray, F_act: np.ndarray):
+        """:meth:`recruitment_problem` (no co-contraction floors) and its :func:`solve_recruitment`
+        without the solver rows of ``geo.zero_coordinates``: only the other rows of ``M`` are
+        assembled and solved (:func:`subjects.recruitment.solve_recruitment_rows`), the same
+        Recruitment and ``b``, bit for bit. Saves building the zero rows, looking for them over every
+        sample and copying the other rows out (~7 ms a nine-muscle session)."""
+        from subjects.recruitment import solve_recruitment_rows
+
+        A = np.ascontiguousarray(geo.moment_arms_m)
+        T, k, n = A.shape
+        positions = [r for r, j in enumerate(_SOLVER_ROWS) if j not in geo.zero_coordinates]
+        M_rows = np.empty((T, len(positions), n))
+        passive = np.empty((T, k))
+        _assemble(A, np.ascontiguousarray(F_act), np.ascontiguousarray(geo.passive_force_N), np.array([_SOLVER_ROWS[r] for r in positions], np.int64),
+                  M_rows, passive)
+        b = self.active_demand(demand, passive)[:, list(_SOLVER_ROWS)]
+        return solve_recruitment_rows(M_rows, positions, k, b, inequality=self.support == "contact"), b
 
     def _fixed_problem(self, geo: Geometry, cap: np.ndarray) -> "_FixedProblem":
         """What :meth:`recruitment_problem` builds that does not depend on the demand (no
@@ -862,7 +888,8 @@ class NineMuscleBody(Body):
         A = np.empty((T, 5, n))
         scale = float(model.moment_arm_scale)
         _opensim_rows_of_terms(values, joints, muscles, scale, scale != 1.0, A)
-        return Geometry(moment_arms_m=A, max_active_force_N=np.broadcast_to(self.subject.f_max_N, (T, n)).copy(), passive_force_N=np.zeros((T, n)))
+        return Geometry(moment_arms_m=A, max_active_force_N=np.broadcast_to(self.subject.f_max_N, (T, n)).copy(), passive_force_N=np.zeros((T, n)),
+                        zero_coordinates=(COORDINATES.index("hip_adduction"), COORDINATES.index("hip_rotation")))
 
     def _recruit(self, geo: Geometry, demand: np.ndarray, cap: np.ndarray, factor, load=None):
         from subjects.response import cocontraction_pattern_rows

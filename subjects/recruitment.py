@@ -470,11 +470,7 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
     k_eq = k - 1 if inequality else k
     if k_eq < 1:
         raise IsotonicError("the recruitment needs at least one equality row besides the inequality (a joint whose moment must be met)")
-    x = np.empty((N, n))
-    lam = np.zeros((N, k))
-    ok = np.empty(N, np.bool_)
-    active = np.zeros(N, np.bool_)
-    iters = 0
+    keep, M_kept = None, M
     if N:
         # Equality rows that are zero everywhere (a body without those degrees of freedom) are
         # left out: their multipliers stay exactly 0 and every other number comes out the same,
@@ -493,17 +489,87 @@ def solve_recruitment(moment_per_activation, demand, lower=None, upper=None, *, 
                 M_kept = prepared.kept.get(tuple(keep))
                 if M_kept is None:
                     M_kept = prepared.kept.setdefault(tuple(keep), np.take(M, keep, axis=1))
-            lam_kept = np.empty((N, keep.size))
-            iters = int(_solve_batch(M_kept, np.take(b, keep, axis=1), lo, hi, k_eq - int(zero.sum()),
-                                     bool(inequality), x, lam_kept, ok, active, int(zero.sum())))
-            lam[:, keep] = lam_kept
-        else:
-            iters = int(_solve_batch(M, b, lo, hi, k_eq, bool(inequality), x, lam, ok, active))
-    res = np.einsum("tji,ti->tj", M, x) - b
+    return _solve_kept(M_kept, keep, b, lo, hi, k_eq, inequality)
+
+
+def _solve_kept(M_kept: np.ndarray, keep: np.ndarray | None, b: np.ndarray, lo: np.ndarray, hi: np.ndarray, k_eq: int,
+                inequality: bool) -> Recruitment:
+    """The solve of :func:`solve_recruitment` on the rows ``keep`` of its ``M`` (``M_kept``, (N, len(keep), n);
+    ``keep`` None: every row), every other row zero in ``M`` and in ``b`` (N, k) at every sample."""
+    N, _, n = M_kept.shape
+    k = b.shape[1]
+    x = np.empty((N, n))
+    lam = np.zeros((N, k))
+    ok = np.empty(N, np.bool_)
+    active = np.zeros(N, np.bool_)
+    iters = 0
+    if keep is None:
+        if N:
+            iters = int(_solve_batch(M_kept, b, lo, hi, k_eq, bool(inequality), x, lam, ok, active))
+        res = np.einsum("tji,ti->tj", M_kept, x) - b
+    else:
+        dropped = k - keep.size
+        lam_kept = np.empty((N, keep.size))
+        iters = int(_solve_batch(M_kept, np.take(b, keep, axis=1), lo, hi, k_eq - dropped, bool(inequality), x, lam_kept, ok, active,
+                                 dropped))
+        lam[:, keep] = lam_kept
+        # M x - b from the kept rows only: einsum gives each row's sum the same way whatever the
+        # other rows, and a left-out row's sum of (+-0.0) products of finite activations is +0.0,
+        # so its residual is 0.0 - b (the rows einsum need not run over, ~2/5 of its work here).
+        res = np.zeros((N, k))
+        res[:, keep] = np.einsum("tji,ti->tj", M_kept, x)
+        res -= b
     if inequality:
         res[:, -1] = np.where(active, res[:, -1], np.maximum(res[:, -1], 0.0))
     feasible = ok & (_row_abs_max(res) <= FEASIBLE_TOL * (1.0 + _row_abs_max(b))) if N else ok
     return Recruitment(activation=x, multipliers=lam, feasible=feasible, residual=res, inequality_active=active, iterations=iters)
+
+
+def solve_recruitment_rows(moment_rows, rows, k: int, demand, *, inequality: bool = False) -> Recruitment:
+    """:func:`solve_recruitment` (bounds 0 and 1) of a ``M`` (N, k, n) that is zero at every sample
+    outside the rows ``rows``, given only those rows: the same result, bit for bit, without building
+    ``M``, looking for its zero rows over every sample, or copying the kept ones out of it.
+
+    Parameters
+    ----------
+    moment_rows : array_like, shape (N, len(rows), n)
+        ``M[:, rows]``.
+    rows : sequence of int, increasing
+        The rows of ``M`` given (the others are zero: a body with no moment arms about some
+        coordinates, :class:`subjects.body.NineMuscleBody`).
+    k : int
+        Rows of ``M``.
+    demand : array_like, shape (N, k)
+    inequality : bool
+        The last row of ``M`` is an upper bound (:func:`solve_recruitment`).
+    """
+    Mr = np.ascontiguousarray(np.asarray(moment_rows, float))
+    rows = np.asarray(rows, np.int64)
+    if Mr.ndim != 3 or Mr.shape[1] != rows.size or not (np.all(np.diff(rows) > 0) and (rows.size == 0 or 0 <= rows[0] <= rows[-1] < k)):
+        raise IsotonicError(f"moment_rows must have shape (N, {rows.size}, n) for increasing rows of {k}, got {Mr.shape}")
+    N, _, n = Mr.shape
+    b = np.ascontiguousarray(np.broadcast_to(np.asarray(demand, float), (N, k)))
+    finite = (math.isfinite(float(Mr.sum())) and math.isfinite(float(b.sum()))) or (np.isfinite(Mr).all() and np.isfinite(b).all())
+    if not finite:
+        raise IsotonicError("moments per activation and demands must be finite")
+    k_eq = k - 1 if inequality else k
+    if k_eq < 1:
+        raise IsotonicError("the recruitment needs at least one equality row besides the inequality (a joint whose moment must be met)")
+    # The rows solve_recruitment would leave out (equality rows zero in M and b at every sample):
+    # a row not given wherever its demand is zero; a given row only if it is zero too (early exit).
+    given = np.zeros(k, bool)
+    given[rows] = True
+    zero = np.zeros(k, bool)
+    if N:
+        for j in np.flatnonzero(~given[:k_eq]):
+            zero[j] = not b[:, j].any()
+        zero[rows] = _zero_rows(Mr, np.take(b, rows, axis=1), int(np.sum(rows < k_eq)))
+    if not np.array_equal(~zero, given):
+        # A row without moment arms but with a demand (or a given row that is zero): the full problem.
+        M = np.zeros((N, k, n))
+        M[:, rows] = Mr
+        return solve_recruitment(M, b, inequality=inequality)
+    return _solve_kept(Mr, rows if zero.any() else None, b, _bounds(None, 0.0, N, n), _bounds(None, 1.0, N, n), k_eq, inequality)
 
 
 def reference_recruitment(moment_per_activation, demand, lower=None, upper=None, *, inequality: bool = False) -> np.ndarray:

@@ -564,3 +564,25 @@ def test_nine_muscle_geometry_from_the_terms_equals_moment_arms_in_opensim_rows(
     ref[:, 0], ref[:, 1], ref[:, 2], ref[:, 3], ref[:, 4] = -A3[:, 0], 0.0, 0.0, A3[:, 1], -A3[:, 2]
     got = body.geometry(m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg).moment_arms_m
     assert _bits_equal(got, ref)
+
+
+@pytest.mark.parametrize("support", ["planner", "contact", "none"])
+def test_nine_muscle_recruitment_without_its_zero_rows_is_the_full_one(support, movement):
+    """The nine-muscle geometry marks hip adduction and rotation as rows without moment arms: the
+    recruitment that leaves them out unassembled (Body._solve_given_rows) gives the full problem's
+    numbers, bit for bit."""
+    import dataclasses
+
+    body = make_body(SUBJECT, "nine-muscle", support=support)
+    m = movement
+    dev = np.zeros((m.n_samples, 3))
+    dev[:, 1] = 30.0 + 0.2 * (m.knee_flexion_deg - 45.0)
+    dev[:, 0] = np.where(np.arange(m.n_samples) % 400 < 200, 4.0, -30.0)
+    geo = body.geometry(m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg, fs_hz=200.0)
+    assert geo.zero_coordinates == (1, 2)
+    demand, _ = body.demand(m.hip_flexion_deg, m.knee_flexion_deg, m.ankle_dorsiflexion_deg, dev)
+    cap = np.full_like(geo.max_active_force_N, 0.6)
+    got = Body._recruit(body, geo, demand, cap, None)
+    want = Body._recruit(body, dataclasses.replace(geo, zero_coordinates=()), demand, cap, None)
+    for a, b in zip(got, want):
+        assert _bits_equal(a, b)

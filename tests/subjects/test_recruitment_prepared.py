@@ -46,3 +46,28 @@ def test_prepared_moments_refuse_what_the_solver_refuses():
     b_bad[5, 3] = np.inf
     with pytest.raises(IsotonicError, match="finite"):
         solve_recruitment(prepare_moments(M), b_bad)
+
+
+@pytest.mark.parametrize("inequality", [False, True])
+@pytest.mark.parametrize("zero_rows", [(), (0, 1), (1, 2), (4,)])
+def test_given_rows_give_the_same_bits(inequality, zero_rows):
+    """solve_recruitment_rows on only the rows of M that are not zero everywhere: the result of
+    solving M itself, a demand on a row without moments (the full problem then) included; and the
+    residual from the kept rows is M x - b computed afresh."""
+    from subjects.recruitment import solve_recruitment_rows
+
+    rng = np.random.default_rng(len(zero_rows) + 5 * inequality)
+    M, b = _problem(rng, zero_rows=zero_rows)
+    rows = [j for j in range(5) if j not in zero_rows]
+    for demand in (b, np.where(np.arange(5) == (zero_rows or (0,))[0], 3.0, b)):
+        want = solve_recruitment(M, demand, inequality=inequality)
+        got = solve_recruitment_rows(M[:, rows], rows, 5, demand, inequality=inequality)
+        for field in ("activation", "multipliers", "feasible", "residual", "inequality_active"):
+            assert getattr(got, field).tobytes() == getattr(want, field).tobytes(), field
+        assert got.iterations == want.iterations
+        fresh = np.einsum("tji,ti->tj", M, want.activation) - demand
+        if inequality:
+            fresh[:, -1] = np.where(want.inequality_active, fresh[:, -1], np.maximum(fresh[:, -1], 0.0))
+        assert want.residual.tobytes() == fresh.tobytes()
+    with pytest.raises(IsotonicError, match="shape"):
+        solve_recruitment_rows(M[:, rows], rows[::-1], 5, b)
