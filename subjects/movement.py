@@ -19,6 +19,7 @@ repetitions.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import numpy as np
@@ -100,6 +101,17 @@ def _min_jerk(x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return x2 * x * (10.0 - 15.0 * x + 6.0 * x2), 30.0 * x2 * (1.0 - 2.0 * x + x2)
 
 
+@functools.lru_cache(maxsize=4)
+def _warp_cosines(n_modes: int) -> np.ndarray:
+    """``cos(pi m tau)`` of the warp's modes ``m = 1..n_modes`` on the 513-point grid of [0, 1] that
+    :func:`set_movement` normalises each warp on, shape (513, n_modes): the same for every
+    repetition, so computed once per process (read-only)."""
+    fine = np.linspace(0.0, 1.0, 513)
+    out = np.cos(np.pi * np.outer(fine, np.arange(1, n_modes + 1)))
+    out.flags.writeable = False
+    return out
+
+
 def _truncated(rng: np.random.Generator, loc: np.ndarray | float, scale: float, lo: float, hi: float, n: int, *, log: bool = False) -> np.ndarray:
     """n draws of a normal (or, with ``log``, lognormal around ``loc``) redrawn until inside [lo, hi]."""
     loc = np.broadcast_to(np.asarray(loc, float), (n,))
@@ -163,7 +175,7 @@ def set_movement(subject: Subject, rng: np.random.Generator, n_reps: int = 10, *
     pause = h.pause_s * np.exp(_PAUSE_CV * rng.standard_normal(n_reps))
     warp = rng.standard_normal((n_reps, _WARP_MODES))
 
-    knee_parts, vel_parts, phase_parts, rep_parts, cycle_parts = [], [], [], [], []
+    knee_parts, vel_parts, phase_codes, rep_codes, cycle_codes, lengths = [], [], [], [], [], []
     rep_start, rep_end = [], []
     count = 0
 
@@ -171,9 +183,11 @@ def set_movement(subject: Subject, rng: np.random.Generator, n_reps: int = 10, *
         nonlocal count
         knee_parts.append(knee)
         vel_parts.append(vel)
-        phase_parts.append(np.full(knee.shape[0], phase, np.int8))
-        rep_parts.append(np.full(knee.shape[0], rep, np.int32))
-        cycle_parts.append(np.full(knee.shape[0], cycle, np.int32))
+        # The codes are constant per segment: repeated once at the end (np.repeat), not filled per segment.
+        phase_codes.append(phase)
+        rep_codes.append(rep)
+        cycle_codes.append(cycle)
+        lengths.append(knee.shape[0])
         count += knee.shape[0]
 
     def still(angle: float, duration_s: float, phase: int, cycle: int) -> None:
@@ -190,11 +204,11 @@ def set_movement(subject: Subject, rng: np.random.Generator, n_reps: int = 10, *
             m = np.arange(1, modes.size + 1)
             # Normalise the warp so that the speed departs from minimum jerk by at most warp_amplitude:
             # phi' = 1 + sum b_m cos(m pi tau) > 0 keeps the extension monotone, phi(0)=0, phi(1)=1.
-            fine = np.linspace(0.0, 1.0, 513)
-            shape = np.cos(np.pi * np.outer(fine, m)) @ modes
+            shape = _warp_cosines(modes.size) @ modes
             coef = modes * (h.warp_amplitude / np.abs(shape).max())
-            phi = tau + (np.sin(np.pi * np.outer(tau, m)) / (np.pi * m)) @ coef
-            dphi = 1.0 + np.cos(np.pi * np.outer(tau, m)) @ coef
+            arg = np.pi * np.outer(tau, m)  # once for the sines and the cosines
+            phi = tau + (np.sin(arg) / (np.pi * m)) @ coef
+            dphi = 1.0 + np.cos(arg) @ coef
         pos, dpos = _min_jerk(phi)
         span = b - a
         add(a + span * pos, span * (fs_hz / n) * dpos * dphi, phase, rep, cycle)
@@ -230,9 +244,9 @@ def set_movement(subject: Subject, rng: np.random.Generator, n_reps: int = 10, *
         hip_flexion_deg=hip,
         ankle_dorsiflexion_deg=ankle,
         knee_velocity_deg_s=np.concatenate(vel_parts),
-        phase=np.concatenate(phase_parts),
-        rep_index=np.concatenate(rep_parts),
-        cycle_index=np.concatenate(cycle_parts),
+        phase=np.repeat(np.array(phase_codes, np.int8), lengths),
+        rep_index=np.repeat(np.array(rep_codes, np.int32), lengths),
+        cycle_index=np.repeat(np.array(cycle_codes, np.int32), lengths),
         rep_start_idx=np.array(rep_start, np.int64),
         rep_end_idx=np.array(rep_end, np.int64),
     )

@@ -104,3 +104,29 @@ def test_mvc_movement_is_isometric_ramp_hold():
     assert np.all(m.effort[hold] == 1.0) and hold.sum() == int(round(s.mvc.hold_s * 200))
     # Smooth ramp and release: a minimum-jerk step over n samples changes by at most 1.875/n per sample.
     assert np.abs(np.diff(m.effort)).max() < 1.9 / (min(s.mvc.ramp_s, s.mvc.release_s) * 200)
+
+
+def test_the_cached_warp_grid_is_the_one_computed_per_repetition():
+    """set_movement normalises each warp on cosines computed once per process (_warp_cosines):
+    the numbers of computing them for every repetition, products with the modes included."""
+    from subjects.movement import _warp_cosines
+
+    fresh = np.cos(np.pi * np.outer(np.linspace(0.0, 1.0, 513), np.arange(1, 4)))
+    assert _warp_cosines(3).tobytes() == fresh.tobytes() and not _warp_cosines(3).flags.writeable
+    for modes in np.random.default_rng(4).standard_normal((20, 3)):
+        assert (_warp_cosines(3) @ modes).tobytes() == (fresh @ modes).tobytes()
+
+
+def test_the_codes_repeated_per_segment_are_those_filled_per_segment():
+    """set_movement repeats each segment's phase, repetition and cycle code once at the end
+    (np.repeat) instead of filling an array per segment: the digest of five subjects' codes (dtypes
+    included) as the per-segment np.full version gave them."""
+    import hashlib
+
+    h = hashlib.sha256()
+    for s in generate_cohort(5, seed=3):
+        m = set_movement(s, subject_streams(3, s.id)["movement"], 10)
+        for a in (m.phase, m.rep_index, m.cycle_index):
+            h.update(a.dtype.str.encode())
+            h.update(a.tobytes())
+    assert h.hexdigest() == "bb92a8c37bd9389d771cee0b24ad10fea78b4b3e6252ceec01a98da13fe7ad79"
