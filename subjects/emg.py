@@ -177,6 +177,14 @@ def _mix(t_in, a_rf, a_vi, lead_s, fs_hz, nonlinearity, c_rf, c_vi, crosstalk, g
         out[k] = v + baseline_rms * baseline[k]
 
 
+@njit(cache=True)
+def _skin_exponent(fs_hz, t0_s, settle_s, out):
+    """``-(np.arange(n) / fs_hz + t0_s) / settle_s`` in one pass, the same operations in their
+    order (four array passes before)."""
+    for k in range(out.shape[0]):
+        out[k] = -(k / fs_hz + t0_s) / settle_s
+
+
 @functools.lru_cache(maxsize=8)
 def _carrier_gain(m: int, fs_hz: float, f_low_hz: float, f_high_hz: float) -> np.ndarray:
     """The Shwedyk shaping gain of a carrier (:func:`subjects.noise.shaping_gain`), once per length,
@@ -239,11 +247,10 @@ def synthesize_emg(
     baseline = rng.standard_normal(n)
     if e.skin_gain_change:
         # Electrode-skin change over the session (cohort.toml [variability.skin_gain_change]):
-        # 1 - skin_gain_change * expm1(-(t0 + t) / skin_settle_s), numpy's expm1 (as before).
-        skin = np.arange(n) / fs_hz
-        skin += t0_s
-        np.negative(skin, out=skin)
-        skin /= e.skin_settle_s
+        # 1 - skin_gain_change * expm1(-(t0 + t) / skin_settle_s), numpy's expm1 (as before) of the
+        # exponent _skin_exponent writes in one pass.
+        skin = np.empty(n)
+        _skin_exponent(float(fs_hz), float(t0_s), float(e.skin_settle_s), skin)
         np.expm1(skin, out=skin)
     else:
         skin = np.zeros(0)

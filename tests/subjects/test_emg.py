@@ -276,3 +276,18 @@ def test_the_cached_carrier_gain_cannot_be_modified():
     with pytest.raises(ValueError):
         g[0] = 1.0
     assert _carrier_gain(128, FS, 40.0, 120.0) is g
+
+
+@pytest.mark.parametrize("n,fs_hz,t0_s,settle_s", [(1, 2000.0, 0.0, 300.0), (200_003, 2000.0, 1234.56789, 412.3), (77, 8000.0, 3.3e3, 17.0)])
+def test_skin_exponent_is_the_array_expression_it_replaces(n, fs_hz, t0_s, settle_s):
+    """synthesize_emg's skin-change exponent in one pass (_skin_exponent): the numbers of the four
+    array passes it replaces."""
+    from subjects.emg import _skin_exponent
+
+    ref = np.arange(n) / fs_hz
+    ref += t0_s
+    np.negative(ref, out=ref)
+    ref /= settle_s
+    out = np.empty(n)
+    _skin_exponent(fs_hz, t0_s, settle_s, out)
+    assert out.tobytes() == ref.tobytes()
