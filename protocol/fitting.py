@@ -26,6 +26,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from numba import njit
 
 from protocol.geometry import DeviceGeometry, cylinder_kinematics, default_geometry_path, rod_position_at_pose_m
 from subjects.errors import IsotonicError
@@ -152,7 +153,11 @@ def fit_device(
     tenths = np.round(np.stack([all_knee, all_hip], axis=1) * 10.0).astype(np.int64)
     lo = tenths.min(axis=0)
     key = (tenths[:, 0] - lo[0]) * (tenths[:, 1].max() - lo[1] + 1) + (tenths[:, 1] - lo[1])
-    first = np.unique(key, return_index=True)[1]
+    # np.unique(key, return_index=True)[1] (each distinct key's first sample, in key order) from one
+    # pass over a table of the keys where it is not much larger than the samples (~3 ms less than
+    # unique's stable sort of a session's ~80 000); the sort otherwise.
+    size = int(key.max()) + 1 if key.size else 0
+    first = _first_of_each_key(key, size) if 0 < size <= 8 * key.size else np.unique(key, return_index=True)[1]
     knee, hip = tenths[first, 0] / 10.0, tenths[first, 1] / 10.0
     ankle = all_ankle[first]
     # The leg is posed once; the search moves only the device (cuff and pivot).
@@ -225,6 +230,27 @@ def fit_device(
     if rmin < limits.margin_m - 1e-6 or rmax > stroke_m - limits.margin_m + 1e-6:
         raise DeviceFitError(f"the device cannot be fitted to {who}: the rod's travel {rmin * 100:.1f}-{rmax * 100:.1f} cm leaves the stroke's margin")
     return DeviceFit(fitted, cuff, fitted.pivot_from_knee_m, rmin, rmax, float(stroke_m), limits.margin_m)
+
+
+@njit(cache=True)
+def _first_of_each_key(key, size):
+    """The index of each distinct value's first occurrence in ``key`` (non-negative ints below
+    ``size``), in increasing order of the values: ``np.unique(key, return_index=True)[1]``."""
+    first = np.full(size, -1, np.int64)
+    for i in range(key.shape[0]):
+        if first[key[i]] < 0:
+            first[key[i]] = i
+    count = 0
+    for v in range(size):
+        if first[v] >= 0:
+            count += 1
+    out = np.empty(count, np.int64)
+    c = 0
+    for v in range(size):
+        if first[v] >= 0:
+            out[c] = first[v]
+            c += 1
+    return out
 
 
 def device_moment_arms(geometry: DeviceGeometry, model: LegModel, knee_grid_deg, *, seated_hip_flexion_deg: float,

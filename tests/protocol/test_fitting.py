@@ -105,3 +105,14 @@ def test_posed_stretches_give_the_same_fit(tmp_path):
     kw = dict(seated_hip_flexion_deg=subject.seated_hip_flexion_deg, stroke_m=program.pneumatics.stroke_m)
     args = (program.geometry, program.model, subject.body_model, cat("knee_flexion_deg"), cat("hip_flexion_deg"), cat("ankle_dorsiflexion_deg"))
     assert fit_device(*args, poses=poses, **kw) == fit_device(*args, **kw)
+
+
+def test_first_of_each_key_is_uniques_return_index():
+    """fit_device's distinct postures from one pass over a key table (_first_of_each_key): the
+    indices np.unique(key, return_index=True) gives."""
+    from protocol.fitting import _first_of_each_key
+
+    rng = np.random.default_rng(6)
+    for n, size in ((1, 1), (50, 7), (80_000, 300_000), (10_000, 10)):
+        key = rng.integers(0, size, n)
+        assert np.array_equal(_first_of_each_key(key, int(key.max()) + 1), np.unique(key, return_index=True)[1])
