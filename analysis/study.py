@@ -1122,7 +1122,10 @@ def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers:
     # imports and compiled kernels instead of a second or two of their own. Decided before this
     # function's threads exist: the pool forks all its workers at the first submit.
     ctx = worker_context()
-    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+    from subjects.allocator import keep_freed_memory
+
+    # The workers' allocator keeps freed pages (subjects.allocator); a forked one inherits it.
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=keep_freed_memory) as pool:
 
         def submit(i: int | None) -> None:
             nonlocal in_flight

@@ -56,6 +56,9 @@ def run_session_in_memory(config: SessionConfig):
 
 
 def main() -> None:
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as every isotonic command and worker does (subjects.allocator); both sides measured with it
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--subjects", type=int, default=4)
     ap.add_argument("--seed", type=int, default=2014)

@@ -74,6 +74,9 @@ def _ours_read_s(path: Path) -> float:
 
 
 def main() -> None:
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as every isotonic command and worker does (subjects.allocator); both sides measured with it
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("folder", nargs="?", type=Path, help="cohort folder (default: generate the default cohort)")
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1, help="processes analysing sessions, this one included (default: CPU count)")

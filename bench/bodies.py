@@ -47,6 +47,9 @@ REST_S = 150.0
 
 
 def main() -> None:
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as every isotonic command and worker does (subjects.allocator); both sides measured with it
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--body", default="rajagopal2023")
     parser.add_argument("--fs", type=float, default=2000.0, help="EMG rate (Hz)")

@@ -119,6 +119,9 @@ def _bench_session_writer(path: Path, s) -> float:
 
 
 def main() -> None:
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as every isotonic command and worker does (subjects.allocator); both sides measured with it
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--jobs", type=int, default=os.cpu_count() or 1)
     ap.add_argument("--subjects", type=int, default=20)

@@ -79,6 +79,9 @@ def _cluster_rate(workers: int, specs) -> float:
 
 
 def main() -> None:
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # as every isotonic command and worker does (subjects.allocator); both sides measured with it
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--subjects", type=int, default=4, help="virtual subjects per measurement")
     ap.add_argument("--seed", type=int, default=9)

@@ -79,6 +79,9 @@ def main(argv: list[str] | None = None) -> None:
     missing argument, a range callback) and the operating system's (permission denied, a directory
     where a file is expected).
     """
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # a command's arrays reuse freed pages instead of faulting in new ones (subjects.allocator)
     try:
         rc = app(args=argv, prog_name="isotonic", standalone_mode=False)
     except IsotonicError as exc:

@@ -197,7 +197,9 @@ def _check_manifest(out: Path, settings: SweepSettings) -> None:
 def _run_one(spec: VirtualSpec) -> dict[str, Any]:
     """A task on a worker (module level: it travels by reference)."""
     from protocol.virtual import virtual_subject
+    from subjects.allocator import keep_freed_memory
 
+    keep_freed_memory()  # once per worker process (subjects.allocator): ~30 ms a subject
     return virtual_subject(spec)
 
 
@@ -300,7 +302,8 @@ class _dask_client:
         # Dask starts workers with MALLOC_TRIM_THRESHOLD_=65536 (to hand memory back to the OS
         # sooner); a virtual subject allocates and frees arrays of a few MB all the time, and with
         # that threshold glibc returns and refetches them from the kernel: measured 0.86 instead of
-        # 0.62 s of CPU per subject. The workers keep Dask's other settings (one BLAS thread).
+        # 0.62 s of CPU per subject. Without it, a worker's first task keeps freed pages for reuse
+        # (_run_one: subjects.allocator). The workers keep Dask's other settings (one BLAS thread).
         environ = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
         environ.pop("MALLOC_TRIM_THRESHOLD_", None)
         # One thread per worker: the simulation is single-threaded NumPy/numba; processes, not

@@ -193,6 +193,9 @@ def _init_worker(updates, stop) -> None:
 
     signal.signal(signal.SIGINT, interrupt)
     _WORKER.update(updates=updates, stop=stop, interrupted=False, busy=False)
+    from subjects.allocator import keep_freed_memory
+
+    keep_freed_memory()  # a spawned worker's own (a forked one inherits its parent's): subjects.allocator
 
 
 def _cohort_worker(config: "SessionConfig", overwrite: bool, resume: bool, after: Optional[Callable] = None) -> dict[str, Any]:
