@@ -630,6 +630,11 @@ def mixed_slope(values: np.ndarray, f5d_N: Sequence[float]) -> MixedSlope:
         return failed(f"the REML optimiser did not converge ({why})")
     if not (np.all(np.isfinite(fe)) and np.isfinite(bse[1]) and bse[1] > 0):
         return failed("the slope's standard error is not finite (singular information matrix)")
+    # Values on the line exactly (no residual variation; y has unit SD here): the likelihood grows
+    # without bound as the residual variance goes to zero, so no variance, and no standard error,
+    # is estimated. statsmodels 0.15 reports such a fit as converged (p ~ 1e-48); 0.14 did not.
+    if not float(res.scale) > 1e-12:
+        return failed("the values lie exactly on the model's lines (no residual variation): its variances cannot be estimated")
     df = n_s - 1
     t = float(fe[1] / bse[1])
     ci = sps.t.interval(CI_LEVEL, df, loc=float(fe[1]), scale=float(bse[1]))
