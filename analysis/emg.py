@@ -436,7 +436,7 @@ def normalise(envelope: np.ndarray, reference: float) -> np.ndarray:
     return np.asarray(envelope, dtype=float) / reference
 
 
-def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray) -> np.ndarray:
+def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray, *, source_step_s: float | None = None) -> np.ndarray:
     """Linear interpolation of an envelope onto another clock (the 200 Hz device ticks).
 
     Linear interpolation suffices because the envelope is already low-passed at 2 Hz, far below
@@ -452,17 +452,20 @@ def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray) -
         Envelope on the source clock (may hold NaN on unfilterable runs).
     t_dst_s : ndarray, shape (m,)
         Target times, s.
+    source_step_s : float, optional
+        The source clock's nominal step (``1 / fs``) where the caller knows it; default the
+        median step of ``t_src_s`` (a pass over all of it: 5-8 ms for a session's EMG).
 
     Returns
     -------
     ndarray, shape (m,)
         Interpolated envelope; NaN where a target time lies outside the source span, inside a gap
-        of more than two source samples, or next to a NaN source sample.
+        of more than two source steps, or next to a NaN source sample.
     """
-    return resample_channels_to_clock(t_src_s, [y], t_dst_s)[0]
+    return resample_channels_to_clock(t_src_s, [y], t_dst_s, source_step_s=source_step_s)[0]
 
 
-def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> list[np.ndarray]:
+def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray, *, source_step_s: float | None = None) -> list[np.ndarray]:
     """:func:`resample_to_clock` of several channels sampled on one clock (e.g. the ground truth's
     forces): the same result for each, the neighbour search and the source clock's nominal step
     done once.
@@ -472,6 +475,8 @@ def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> 
     t_src_s : ndarray, shape (n,)
     ys : sequence of ndarray, each shape (n,)
     t_dst_s : ndarray, shape (m,)
+    source_step_s : float, optional
+        As :func:`resample_to_clock`.
 
     Returns
     -------
@@ -486,7 +491,9 @@ def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> 
     td = t_dst_s[inside]
     # Right neighbour index; the value is valid only if both neighbours are finite and close.
     j = np.clip(np.searchsorted(t_src_s, td, side="left"), 1, t_src_s.size - 1)
-    dt_nominal = np.median(np.diff(t_src_s))
+    if source_step_s is not None and not float(source_step_s) > 0:
+        raise IsotonicError(f"the source clock's step must be positive, got {source_step_s!r} s")
+    dt_nominal = np.median(np.diff(t_src_s)) if source_step_s is None else float(source_step_s)
     close = t_src_s[j] - t_src_s[j - 1] <= 2.0 * dt_nominal
     outs = []
     for y in ys:

@@ -29,7 +29,7 @@ import pandas as pd
 
 from analysis.binning import BinnedCurve
 from analysis.metrics import rms_deviation_from_target
-from analysis.segmentation import Repetition, SegmentParams, _check_events, _cut
+from analysis.segmentation import Repetition, SegmentParams, _check_events, _cut, _event_rows
 from subjects.errors import IsotonicError
 
 __all__ = ["SetTarget", "plan_targets", "target_curve", "rms_deviation_from_target", "segment_returns", "PLAN_ATTACHMENT"]
@@ -170,7 +170,7 @@ def segment_returns(
     out: dict[str, list[Repetition]] = {}
     label: str | None = None
     open_at: tuple[int, float] | None = None
-    for row in ev.itertuples(index=False):
+    for row in _event_rows(ev):
         kind = row.kind
         if kind == "set_start":
             label = "" if pd.isna(row.set_label) else str(row.set_label)

@@ -13,6 +13,7 @@ to the set's ``issues`` rather than taken silently.
 
 from __future__ import annotations
 
+from collections import namedtuple
 from dataclasses import dataclass, field
 from typing import Mapping
 
@@ -132,6 +133,16 @@ class SetSegments:
     def complete(self) -> bool:
         """True when the set ended and has every expected repetition, with no issue noted."""
         return self.ended and not self.issues and (self.expected_reps is None or self.n_reps >= self.expected_reps)
+
+
+_EventRow = namedtuple("_EventRow", _REQUIRED_COLUMNS)
+
+
+def _event_rows(ev: pd.DataFrame):
+    """The rows of an events table as named tuples of its required columns' Python values: what
+    ``itertuples`` gives of them, without pandas' access to an Arrow string column value by value
+    (a session's few hundred events: 2 ms -> 0.4 ms a pass)."""
+    return map(_EventRow._make, zip(*(ev[c].tolist() for c in _REQUIRED_COLUMNS)))
 
 
 def _check_events(events: pd.DataFrame) -> pd.DataFrame:
@@ -281,7 +292,7 @@ def segment_sets(
         order.append(label)
         cur = None
 
-    for row in ev.itertuples(index=False):
+    for row in _event_rows(ev):
         kind = row.kind
         if kind == "set_start":
             if cur is not None:

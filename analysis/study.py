@@ -329,7 +329,7 @@ def analyze_session(session: SessionLike, params: AnalysisParams = AnalysisParam
         refs.append(mvc_reference(env[sel], fs, params.envelope))
     ref = max(refs)
 
-    channels = {"emg_norm": resample_to_clock(t_emg, normalise(env, ref), t_dev)}
+    channels = {"emg_norm": resample_to_clock(t_emg, normalise(env, ref), t_dev, source_step_s=1.0 / fs)}
     gt = getattr(session, "ground_truth", None)
     has_gt = gt is not None and len(gt) > 0 and "rf_force_N" in gt.columns
     has_target = has_gt and "target_force_N" in gt.columns and bool(np.isfinite(gt["target_force_N"].to_numpy(dtype=float)).any())

@@ -191,3 +191,17 @@ def test_channels_resampled_together_equal_each_resampled_alone():
     for y, out in zip((a, b), together):
         np.testing.assert_array_equal(out, resample_to_clock(t_src, y, t_dst))
     assert np.isnan(together[0][(t_dst > 2.01) & (t_dst < 2.49)]).all() and np.isfinite(together[0][(t_dst > 0) & (t_dst < 1.9)]).all()
+
+
+def test_a_known_source_step_gives_what_the_median_step_gives():
+    fs = 2000.0
+    # Two runs with a rest between them, sample times as a recording counts them.
+    t = np.concatenate([0.5 + np.arange(3000) / fs, 4.0 + np.arange(2000) / fs])
+    y = np.abs(np.sin(t))
+    t_dev = np.arange(0.0, 6.0, 1 / 200.0)
+    median = resample_to_clock(t, y, t_dev)
+    known = resample_to_clock(t, y, t_dev, source_step_s=1.0 / fs)
+    assert np.array_equal(known, median, equal_nan=True)
+    assert np.isnan(known[(t_dev > 2.0) & (t_dev < 4.0)]).all() and np.isfinite(known[(t_dev > 0.6) & (t_dev < 1.9)]).all()
+    with pytest.raises(IsotonicError, match="step must be positive"):
+        resample_to_clock(t, y, t_dev, source_step_s=0.0)
