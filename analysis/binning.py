@@ -191,21 +191,21 @@ def bin_by_angle(
     if len(angles_deg) != len(values):
         raise IsotonicError(f"{len(angles_deg)} angle arrays but {len(values)} value arrays")
     nb = params.n_bins
-    idx_all: list[np.ndarray] = []
-    val_all: list[np.ndarray] = []
-    n_reps = np.zeros(nb, dtype=np.int64)
-    for a, v in zip(angles_deg, values):
-        a = np.asarray(a, dtype=float)
-        v = np.asarray(v, dtype=float)
+    angles = [np.asarray(a, dtype=float) for a in angles_deg]
+    vals = [np.asarray(v, dtype=float) for v in values]
+    for a, v in zip(angles, vals):
         if a.shape != v.shape:
             raise IsotonicError(f"a repetition has {a.size} angles but {v.size} values")
-        k = _bin_index(a, params)
-        keep = (k >= 0) & np.isfinite(v)
-        idx_all.append(k[keep])
-        val_all.append(v[keep])
-        n_reps += np.bincount(k[keep], minlength=nb) > 0  # repetitions with a sample in each bin
-    idx = np.concatenate(idx_all) if idx_all else np.zeros(0, dtype=np.int64)
-    val = np.concatenate(val_all) if val_all else np.zeros(0)
+    # All repetitions in one pass (the samples in repetition order, as one loop per repetition
+    # would gather them: the sums below are the same, term for term).
+    a = np.concatenate([x.ravel() for x in angles]) if angles else np.zeros(0)
+    v = np.concatenate([x.ravel() for x in vals]) if vals else np.zeros(0)
+    rep = np.repeat(np.arange(len(angles)), [x.size for x in angles])
+    k = _bin_index(a, params)
+    keep = (k >= 0) & np.isfinite(v)
+    idx, val = k[keep], v[keep]
+    # Repetitions with a sample in each bin.
+    n_reps = (np.bincount(rep[keep] * nb + idx, minlength=len(angles) * nb).reshape(len(angles), nb) > 0).sum(axis=0)
 
     n = np.bincount(idx, minlength=nb)
     with np.errstate(invalid="ignore", divide="ignore"):

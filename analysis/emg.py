@@ -500,7 +500,7 @@ def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray, *, 
         out = np.full(t_dst_s.shape, np.nan)
         finite = np.isfinite(y)
         ok = close & finite[j] & finite[j - 1]
-        vals = np.interp(td, t_src_s, np.where(finite, y, 0.0))
+        vals = np.interp(td, t_src_s, y if finite.all() else np.where(finite, y, 0.0))
         out[inside] = np.where(ok, vals, np.nan)
         outs.append(out)
     return outs
