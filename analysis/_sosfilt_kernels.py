@@ -1,5 +1,7 @@
 """The compiled loops of :mod:`analysis.filtering` (their own module: ``analysis`` imports numba
-only when a signal is filtered)."""
+only when a signal is filtered). Each is scipy's ``_sosfilt`` loop, in place on the signals and
+their states; the several-signal ones interleave independent recurrences and stop at the
+shortest signal, leaving the rest to the caller."""
 
 from __future__ import annotations
 
@@ -21,8 +23,8 @@ def one(sos, x, z):
 
 @njit(cache=True, nogil=True)
 def pair(sos, a, za, b, zb):
-    """:func:`one` on ``a`` and ``b`` at once: in lockstep over the shorter one's length (two
-    independent recurrences interleaved), then the rest of the longer one alone."""
+    """:func:`one` on ``a`` and ``b`` at once, in lockstep (two independent recurrences
+    interleaved) over the shorter one's length ``m``; returns ``m``."""
     m = min(a.shape[0], b.shape[0])
     for n in range(m):
         xa = a[n]
@@ -38,7 +40,42 @@ def pair(sos, a, za, b, zb):
             xb = nb
         a[n] = xa
         b[n] = xb
-    if a.shape[0] > m:
-        one(sos, a[m:], za)
-    elif b.shape[0] > m:
-        one(sos, b[m:], zb)
+    return m
+
+
+@njit(cache=True, nogil=True)
+def quad(sos, a, za, b, zb, c, zc, d, zd):
+    """:func:`one` on four signals in lockstep over the shortest one's length ``m``; returns ``m``."""
+    m = min(min(a.shape[0], b.shape[0]), min(c.shape[0], d.shape[0]))
+    for n in range(m):
+        xa = a[n]
+        xb = b[n]
+        xc = c[n]
+        xd = d[n]
+        for s in range(sos.shape[0]):
+            b0 = sos[s, 0]
+            b1 = sos[s, 1]
+            b2 = sos[s, 2]
+            a1 = sos[s, 4]
+            a2 = sos[s, 5]
+            na = b0 * xa + za[s, 0]
+            nb = b0 * xb + zb[s, 0]
+            nc = b0 * xc + zc[s, 0]
+            nd = b0 * xd + zd[s, 0]
+            za[s, 0] = b1 * xa - a1 * na + za[s, 1]
+            zb[s, 0] = b1 * xb - a1 * nb + zb[s, 1]
+            zc[s, 0] = b1 * xc - a1 * nc + zc[s, 1]
+            zd[s, 0] = b1 * xd - a1 * nd + zd[s, 1]
+            za[s, 1] = b2 * xa - a2 * na
+            zb[s, 1] = b2 * xb - a2 * nb
+            zc[s, 1] = b2 * xc - a2 * nc
+            zd[s, 1] = b2 * xd - a2 * nd
+            xa = na
+            xb = nb
+            xc = nc
+            xd = nd
+        a[n] = xa
+        b[n] = xb
+        c[n] = xc
+        d[n] = xd
+    return m

@@ -4,9 +4,9 @@
 Why not scipy's function itself: a recursive filter is bound by the latency of its recurrence
 (each output sample waits for the previous one through every section), so one signal keeps a
 core's arithmetic units mostly idle. A session's EMG is a handful of independent runs (one per
-recorded block); filtering two of them in lockstep fills the pipeline with the other's work.
-Measured on 2 kHz session EMG (the 4-section band-pass and 2-section low-pass of
-``analysis.emg``): about half of scipy's time for the envelope's four passes.
+recorded block); filtering four (or two) of them in lockstep fills the pipeline with the others'
+work. Measured on 2 kHz session EMG (the 4-section band-pass and 2-section low-pass of
+``analysis.emg``): about a third of scipy's time for the envelope's four passes.
 
 The arithmetic is scipy's own, operation for operation (``scipy/signal/_sosfilt.pyx``: direct
 form II transposed, ``x_new = b0 x + z0; z0 = b1 x - a1 x_new + z1; z1 = b2 x - a2 x_new``), with
@@ -53,19 +53,35 @@ def _extend(x: np.ndarray, edge: int, padtype: str) -> np.ndarray:
     return out
 
 
+def _filter_all(sos: np.ndarray, items: list[tuple[np.ndarray, np.ndarray]]) -> None:
+    """Filter every ``(signal, state)`` in place, four (or two) signals in lockstep at a time.
+
+    The longest signals go together; a group runs to its shortest member's end and the others'
+    remaining samples (with their states) go back to the pool. Which signals share a kernel call
+    does not change any number: each keeps its own state and its own order of operations."""
+    from analysis._sosfilt_kernels import one, pair, quad  # numba: loaded when a signal is first filtered
+
+    pool = [(x, z) for x, z in items if x.shape[0]]
+    while pool:
+        pool.sort(key=lambda item: item[0].shape[0], reverse=True)
+        if len(pool) >= 4:
+            group, pool = pool[:4], pool[4:]
+            m = quad(sos, *[v for item in group for v in item])
+        elif len(pool) >= 2:
+            group, pool = pool[:2], pool[2:]
+            m = pair(sos, *[v for item in group for v in item])
+        else:
+            one(sos, *pool[0])
+            return
+        pool += [(x[m:], z) for x, z in group if x.shape[0] > m]
+
+
 def _passes(sos: np.ndarray, bufs: list[np.ndarray], zi: np.ndarray) -> None:
-    """Forward then backward pass over every buffer, in place, two buffers at a time."""
-    from analysis._sosfilt_kernels import one, pair  # numba: loaded when a signal is first filtered
-    # Pairs of similar length keep the lockstep long; order does not change any result.
-    order = sorted(range(len(bufs)), key=lambda i: bufs[i].shape[0], reverse=True)
+    """Forward then backward pass over every buffer, in place; each pass starts from scipy's
+    initial state, ``sosfilt_zi`` times the pass's first sample."""
     for backward in (False, True):
         views = [b[::-1] if backward else b for b in bufs]
-        for k in range(0, len(order) - 1, 2):
-            a, b = views[order[k]], views[order[k + 1]]
-            pair(sos, a, zi * a[0], b, zi * b[0])
-        if len(order) % 2:
-            a = views[order[-1]]
-            one(sos, a, zi * a[0])
+        _filter_all(sos, [(v, zi * v[0]) for v in views])
 
 
 def sosfiltfilt_many(sos: np.ndarray, signals: Sequence[np.ndarray], padtype: str = "odd",
