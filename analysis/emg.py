@@ -235,7 +235,7 @@ def linear_envelopes(xs: list[np.ndarray], fs_hz: float, params: EnvelopeParams 
     The same numbers as scipy's band-pass, rectify and low-pass chain (``bandpass``, ``rectify``,
     ``lowpass``) on each stream, bit for bit on x86-64: the filters run through
     :func:`analysis.filtering.sosfiltfilt_many` (scipy's arithmetic, two streams interleaved), in
-    about 60 % of scipy's time for a session's EMG.
+    about 55 % of scipy's time for a session's EMG (22 against 37-43 ms).
 
     Parameters
     ----------

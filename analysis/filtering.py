@@ -6,7 +6,7 @@ Why not scipy's function itself: a recursive filter is bound by the latency of i
 core's arithmetic units mostly idle. A session's EMG is a handful of independent runs (one per
 recorded block); filtering four (or two) of them in lockstep fills the pipeline with the others'
 work. Measured on 2 kHz session EMG (the 4-section band-pass and 2-section low-pass of
-``analysis.emg``): about a third of scipy's time for the envelope's four passes.
+``analysis.emg``): the envelope of a session in 22 ms against scipy's 37-43 ms (best of 15).
 
 The arithmetic is scipy's own, operation for operation (``scipy/signal/_sosfilt.pyx``: direct
 form II transposed, ``x_new = b0 x + z0; z0 = b1 x - a1 x_new + z1; z1 = b2 x - a2 x_new``), with
