@@ -453,9 +453,24 @@ def mismatched_options(program: SessionProgram, this_run: dict[str, dict[str, An
             continue
         now = opt.value(program, this_run)
         if _canonical(was) != _canonical(now):
-            show = lambda v: (json.dumps(_canonical(v))[:40] + "...") if len(json.dumps(_canonical(v))) > 43 else json.dumps(_canonical(v))
-            out.append(f"{opt.option} (recorded {show(was)}, now {show(now)})")
+            out.append(f"{opt.option} (recorded {_shown(was)}, now {_shown(now)})")
     return out
+
+
+def _shown(value: Any) -> str:
+    """A recorded option's value as a user typed it: whole numbers without ``.0`` (``--seed 4``,
+    not 4.0: the comparison makes every number a float), long values cut at 40 characters."""
+    def whole(v: Any) -> Any:
+        if isinstance(v, float) and v.is_integer():
+            return int(v)
+        if isinstance(v, dict):
+            return {k: whole(x) for k, x in v.items()}
+        if isinstance(v, list):
+            return [whole(x) for x in v]
+        return v
+
+    text = json.dumps(whole(_canonical(value)))
+    return text[:40] + "..." if len(text) > 43 else text
 
 
 @dataclass(frozen=True)

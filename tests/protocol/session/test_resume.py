@@ -51,7 +51,7 @@ def test_a_resumption_refuses_every_option_that_differs_naming_them(interrupted,
     for option in ("--reps", "--rest-s", "--emg-rate"):
         assert option in msg
     assert "--seed" not in msg and "--plan" not in msg
-    assert "(recorded 1.0, now 2.0)" in msg  # says what each was and is
+    assert "--reps (recorded 1, now 2)" in msg  # says what each was and is, as typed (not 1.0)
     # a plan file that differs from the one recorded (here: none given at first, another plan now)
     from protocol.planning import plan as make_plan
     from protocol.planning import cylinder_limits

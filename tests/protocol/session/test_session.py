@@ -121,7 +121,7 @@ def test_refusals(tmp_path, short_session):
     done = run_session(config, resume=True)
     assert done["status"] == "already complete"
     # A complete session resumed with other options is refused, naming them, not reported done.
-    with pytest.raises(IsotonicError, match=r"already complete, recorded with other options: --seed \(recorded 5.0, now 6.0\).*--overwrite"):
+    with pytest.raises(IsotonicError, match=r"already complete, recorded with other options: --seed \(recorded 5, now 6\).*--overwrite"):
         run_session(dataclasses.replace(config, seed=6), resume=True)
     blocker = tmp_path / "file"
     blocker.write_text("not a folder")
