@@ -1265,7 +1265,8 @@ def analyze_folder_detailed(
             extras.append(extra)
             sources.append(path)
         else:
-            excluded.append({"source": str(path), "reason": payload})
+            # A reader's message names the file already: the source says it once.
+            excluded.append({"source": str(path), "reason": str(payload).removeprefix(f"{path}: ")})
     if not results:
         reasons = "; ".join(f"{e['source']}: {e['reason']}" for e in excluded)
         raise IsotonicError(f"no session under {directory} could be analysed ({reasons})")

@@ -203,3 +203,12 @@ def test_folder_discovery_and_damaged_file(tmp_path, cohort):
 
     with pytest.raises(IsotonicError, match="unreadable recording"):
         analyze_folder(tmp_path, reader=crashing_reader)
+
+
+def test_a_file_that_is_not_a_recording_is_named_once(tmp_path):
+    bad = tmp_path / "sub-01" / "ses-01" / "sub-01_ses-01_task-isotonic.mcap"
+    bad.parent.mkdir(parents=True)
+    bad.write_bytes(b"not a recording")
+    with pytest.raises(IsotonicError, match="not an MCAP file") as info:
+        analyze_folder(tmp_path)
+    assert str(info.value).count(str(bad)) == 1
