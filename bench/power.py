@@ -10,7 +10,8 @@ and reader's first use), so that neither is charged a one-off cost:
   seconds per virtual subject, with the nine-muscle body and, where sessions take a ``body``, the
   rajagopal2023 body;
 - peer: the same subjects through ``protocol.session.run.run_session`` (MCAP file) +
-  ``analysis.study.read_for_analysis`` + ``analysis.study.analyze_session``;
+  ``analysis.study.read_for_analysis`` + ``analysis.study.analyze_session``, each subject right
+  after ours (the two alternate, so that the machine's load falls on both alike);
 - a LocalCluster of 1 and of 2 single-threaded workers running the same virtual subjects (after a
   warm-up task per worker), subjects per second;
 - with ``--acceptance``: the wall time of ``isotonic power --subjects 4 --subjects 12 --cohorts 12
@@ -90,7 +91,12 @@ def main() -> None:
 
     result: dict = {"subjects": args.subjects, "cpu_count": os.cpu_count(), "load_avg_1min_start": os.getloadavg()[0]}
     virtual_subject(_specs(args.seed, 1, "nine-muscle", first=90)[0])  # warm-up: numba, TOMLs, plan
-    ours, ours_cpu = _ours(_specs(args.seed, args.subjects, "nine-muscle"))
+    with tempfile.TemporaryDirectory() as tmp:
+        _peer(_specs(args.seed, 1, "nine-muscle", first=90), Path(tmp))  # warm-up: the file path's first use
+        # Subject by subject, ours then the peer's: a change in the machine's load falls on both alike.
+        times = [(_ours([s]), _peer([s], Path(tmp))) for s in _specs(args.seed, args.subjects, "nine-muscle")]
+    ours, ours_cpu = (sum(o[k] for o, _ in times) / len(times) for k in (0, 1))
+    peer, peer_cpu = (sum(p[k] for _, p in times) / len(times) for k in (0, 1))
     result.update(virtual_s_per_subject_nine_muscle=ours, virtual_cpu_s_per_subject_nine_muscle=ours_cpu)
     if "rajagopal2023" in body_names():
         virtual_subject(_specs(args.seed, 1, "rajagopal2023", first=90)[0])
@@ -99,9 +105,6 @@ def main() -> None:
     else:
         result["virtual_s_per_subject_rajagopal2023"] = None
         result["rajagopal2023_note"] = "sessions take no body choice in this build"
-    with tempfile.TemporaryDirectory() as tmp:
-        _peer(_specs(args.seed, 1, "nine-muscle", first=90), Path(tmp))  # warm-up: the file path's first use
-        peer, peer_cpu = _peer(_specs(args.seed, args.subjects, "nine-muscle"), Path(tmp))
     result.update(peer_run_record_analyse_s_per_subject=peer, peer_run_record_analyse_cpu_s_per_subject=peer_cpu,
                   speedup_vs_run_record_analyse=peer / ours, speedup_cpu_vs_run_record_analyse=peer_cpu / ours_cpu)
     specs = _specs(args.seed, 3 * args.subjects, "nine-muscle", first=20)
