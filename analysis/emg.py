@@ -30,6 +30,7 @@ __all__ = [
     "rectify",
     "lowpass",
     "linear_envelope",
+    "linear_envelopes",
     "contiguous_runs",
     "stream_envelope",
     "mvc_reference",
@@ -213,8 +214,62 @@ def lowpass(x: np.ndarray, fs_hz: float, params: EnvelopeParams = EnvelopeParams
     # Even (mirror) padding over one period of the cut-off: the default odd padding reflects the
     # signal about its first sample, which for a rectified, noisy signal is a random level and
     # leaves a transient of about 1/cut-off at each end; a mirror keeps the level statistics.
-    padlen = int(min(x.shape[-1] - 1, round(fs_hz / params.lowpass_hz)))
+    padlen = _lowpass_padlen(x.shape[-1], fs_hz, params)
     return signal.sosfiltfilt(sos, x, axis=-1, padtype="even", padlen=padlen)
+
+
+def _lowpass_padlen(n: int, fs_hz: float, params: EnvelopeParams) -> int:
+    return int(min(n - 1, round(fs_hz / params.lowpass_hz)))
+
+
+def _check_envelope_input(x: np.ndarray, fs_hz: float, params: EnvelopeParams) -> None:
+    """What `bandpass` and then `lowpass` refuse, in their order, with their messages."""
+    low, high = params.band_hz(fs_hz)
+    _check_length(x, _band_sos(float(fs_hz), low, high, params.band_order), "EMG band-pass", fs_hz)
+    _check_length(x, _low_sos(float(fs_hz), params.lowpass_hz, params.lowpass_order), "EMG envelope low-pass", fs_hz)
+
+
+def linear_envelopes(xs: list[np.ndarray], fs_hz: float, params: EnvelopeParams = EnvelopeParams()) -> list[np.ndarray]:
+    """`linear_envelope` of several contiguous 1-D streams at once (the runs of a session).
+
+    The same numbers as scipy's band-pass, rectify and low-pass chain (``bandpass``, ``rectify``,
+    ``lowpass``) on each stream, bit for bit on x86-64: the filters run through
+    :func:`analysis.filtering.sosfiltfilt_many` (scipy's arithmetic, two streams interleaved), in
+    about 55 % of scipy's time for a session's EMG (22 against 37-43 ms).
+
+    Parameters
+    ----------
+    xs : list of ndarray, each shape (n_i,)
+        Raw EMG, V.
+    fs_hz : float
+    params : EnvelopeParams
+
+    Returns
+    -------
+    list of ndarray, each shape (n_i,)
+        Envelopes, V.
+
+    Raises
+    ------
+    IsotonicError
+        As `linear_envelope`, for the first stream it refuses.
+    """
+    from analysis.filtering import sosfiltfilt_many
+
+    xs = [np.asarray(x, dtype=float) for x in xs]
+    for x in xs:
+        if x.ndim != 1:
+            raise IsotonicError(f"linear_envelopes takes 1-D streams, got shape {x.shape}")
+        _check_envelope_input(x, fs_hz, params)
+    if not xs:
+        return []
+    low, high = params.band_hz(fs_hz)
+    band = sosfiltfilt_many(_band_sos(float(fs_hz), low, high, params.band_order), xs)
+    rect = [rectify(b) for b in band]
+    env = sosfiltfilt_many(_low_sos(float(fs_hz), params.lowpass_hz, params.lowpass_order), rect, padtype="even",
+                           padlen=[_lowpass_padlen(r.shape[0], fs_hz, params) for r in rect])
+    # The mirror padding of the low-pass: see `lowpass`.
+    return [np.maximum(e, 0.0) for e in env] if params.clip_negative else env
 
 
 def linear_envelope(x: np.ndarray, fs_hz: float, params: EnvelopeParams = EnvelopeParams()) -> np.ndarray:
@@ -234,6 +289,8 @@ def linear_envelope(x: np.ndarray, fs_hz: float, params: EnvelopeParams = Envelo
         Envelope, V, non-negative unless ``params.clip_negative`` is off. Its mean equals the mean
         of the rectified band-passed signal (the low-pass has unit DC gain); for Gaussian EMG of standard deviation s in the band it is ``s * sqrt(2/pi)``.
     """
+    if np.ndim(x) == 1:
+        return linear_envelopes([x], fs_hz, params)[0]  # the same numbers, faster
     band = bandpass(x, fs_hz, params)
     rect = rectify(band)
     env = lowpass(rect, fs_hz, params)
@@ -305,15 +362,21 @@ def stream_envelope(
     out = np.full_like(x, np.nan)
     notes: list[str] = []
     runs = contiguous_runs(t_s, fs_hz) if runs is None else runs
+    usable = []
     for k, run in enumerate(runs):
         if k > 0:
             notes.append(f"EMG gap of {t_s[run.start] - t_s[run.start - 1]:.3f} s at t = {t_s[run.start - 1]:.3f} s")
         try:
-            out[run] = linear_envelope(x[run], fs_hz, params)
+            _check_envelope_input(x[run], fs_hz, params)
         except IsotonicError:
             notes.append(
                 f"EMG run of {run.stop - run.start} samples at t = {t_s[run.start]:.3f} s too short to filter; left out"
             )
+        else:
+            usable.append(run)
+    # Every run on its own (filtering across a gap would smear it), all of them in one call.
+    for run, env in zip(usable, linear_envelopes([x[run] for run in usable], fs_hz, params)):
+        out[run] = env
     return out, notes
 
 
@@ -373,7 +436,7 @@ def normalise(envelope: np.ndarray, reference: float) -> np.ndarray:
     return np.asarray(envelope, dtype=float) / reference
 
 
-def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray) -> np.ndarray:
+def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray, *, source_step_s: float | None = None) -> np.ndarray:
     """Linear interpolation of an envelope onto another clock (the 200 Hz device ticks).
 
     Linear interpolation suffices because the envelope is already low-passed at 2 Hz, far below
@@ -389,17 +452,20 @@ def resample_to_clock(t_src_s: np.ndarray, y: np.ndarray, t_dst_s: np.ndarray) -
         Envelope on the source clock (may hold NaN on unfilterable runs).
     t_dst_s : ndarray, shape (m,)
         Target times, s.
+    source_step_s : float, optional
+        The source clock's nominal step (``1 / fs``) where the caller knows it; default the
+        median step of ``t_src_s`` (a pass over all of it: 5-8 ms for a session's EMG).
 
     Returns
     -------
     ndarray, shape (m,)
         Interpolated envelope; NaN where a target time lies outside the source span, inside a gap
-        of more than two source samples, or next to a NaN source sample.
+        of more than two source steps, or next to a NaN source sample.
     """
-    return resample_channels_to_clock(t_src_s, [y], t_dst_s)[0]
+    return resample_channels_to_clock(t_src_s, [y], t_dst_s, source_step_s=source_step_s)[0]
 
 
-def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> list[np.ndarray]:
+def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray, *, source_step_s: float | None = None) -> list[np.ndarray]:
     """:func:`resample_to_clock` of several channels sampled on one clock (e.g. the ground truth's
     forces): the same result for each, the neighbour search and the source clock's nominal step
     done once.
@@ -409,6 +475,8 @@ def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> 
     t_src_s : ndarray, shape (n,)
     ys : sequence of ndarray, each shape (n,)
     t_dst_s : ndarray, shape (m,)
+    source_step_s : float, optional
+        As :func:`resample_to_clock`.
 
     Returns
     -------
@@ -423,14 +491,16 @@ def resample_channels_to_clock(t_src_s: np.ndarray, ys, t_dst_s: np.ndarray) -> 
     td = t_dst_s[inside]
     # Right neighbour index; the value is valid only if both neighbours are finite and close.
     j = np.clip(np.searchsorted(t_src_s, td, side="left"), 1, t_src_s.size - 1)
-    dt_nominal = np.median(np.diff(t_src_s))
+    if source_step_s is not None and not float(source_step_s) > 0:
+        raise IsotonicError(f"the source clock's step must be positive, got {source_step_s!r} s")
+    dt_nominal = np.median(np.diff(t_src_s)) if source_step_s is None else float(source_step_s)
     close = t_src_s[j] - t_src_s[j - 1] <= 2.0 * dt_nominal
     outs = []
     for y in ys:
         out = np.full(t_dst_s.shape, np.nan)
         finite = np.isfinite(y)
         ok = close & finite[j] & finite[j - 1]
-        vals = np.interp(td, t_src_s, np.where(finite, y, 0.0))
+        vals = np.interp(td, t_src_s, y if finite.all() else np.where(finite, y, 0.0))
         out[inside] = np.where(ok, vals, np.nan)
         outs.append(out)
     return outs

@@ -329,7 +329,7 @@ def analyze_session(session: SessionLike, params: AnalysisParams = AnalysisParam
         refs.append(mvc_reference(env[sel], fs, params.envelope))
     ref = max(refs)
 
-    channels = {"emg_norm": resample_to_clock(t_emg, normalise(env, ref), t_dev)}
+    channels = {"emg_norm": resample_to_clock(t_emg, normalise(env, ref), t_dev, source_step_s=1.0 / fs)}
     gt = getattr(session, "ground_truth", None)
     has_gt = gt is not None and len(gt) > 0 and "rf_force_N" in gt.columns
     has_target = has_gt and "target_force_N" in gt.columns and bool(np.isfinite(gt["target_force_N"].to_numpy(dtype=float)).any())
@@ -1122,7 +1122,10 @@ def _share_work(work: Callable[[Path], tuple], files: Sequence[Path], n_workers:
     # imports and compiled kernels instead of a second or two of their own. Decided before this
     # function's threads exist: the pool forks all its workers at the first submit.
     ctx = worker_context()
-    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx) as pool:
+    from subjects.allocator import keep_freed_memory
+
+    # The workers' allocator keeps freed pages (subjects.allocator); a forked one inherits it.
+    with ProcessPoolExecutor(max_workers=n_workers, mp_context=ctx, initializer=keep_freed_memory) as pool:
 
         def submit(i: int | None) -> None:
             nonlocal in_flight
@@ -1262,7 +1265,8 @@ def analyze_folder_detailed(
             extras.append(extra)
             sources.append(path)
         else:
-            excluded.append({"source": str(path), "reason": payload})
+            # A reader's message names the file already: the source says it once.
+            excluded.append({"source": str(path), "reason": str(payload).removeprefix(f"{path}: ")})
     if not results:
         reasons = "; ".join(f"{e['source']}: {e['reason']}" for e in excluded)
         raise IsotonicError(f"no session under {directory} could be analysed ({reasons})")
