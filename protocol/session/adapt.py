@@ -354,8 +354,17 @@ def _slice_movement(mov, a: int, b: int):
 
 
 def _slice_kinematics(kin, a: int, b: int, T: int):
-    return dataclasses.replace(kin, **{f.name: getattr(kin, f.name)[a:b] for f in dataclasses.fields(kin)
-                                       if isinstance(getattr(kin, f.name), np.ndarray) and getattr(kin, f.name).shape[:1] == (T,)})
+    """The samples [a, b) of the cylinder kinematics, its posed leg (``pose``, reused for the leg's
+    weight at the same samples) included."""
+    def per_sample(obj):
+        return {f.name: getattr(obj, f.name)[a:b] for f in dataclasses.fields(obj)
+                if isinstance(getattr(obj, f.name), np.ndarray) and getattr(obj, f.name).shape[:1] == (T,)}
+
+    changes = per_sample(kin)
+    pose = getattr(kin, "pose", None)
+    if pose is not None:
+        changes["pose"] = dataclasses.replace(pose, **per_sample(pose))
+    return dataclasses.replace(kin, **changes)
 
 
 def simulate_adaptive_block(

@@ -294,3 +294,20 @@ def test_study_refuses_kept_sessions_with_another_emg_model():
     _check_kept_sessions(fa("hill"), 1, 2, adapt_gain=0.5, adapt_emg_model="hill")
     with pytest.raises(IsotonicError, match="--adapt-emg-model hill"):
         _check_kept_sessions(fa("hill"), 1, 2, adapt_gain=0.5)
+
+
+def test_a_repetition_s_kinematics_carry_its_own_posed_leg(tmp_path):
+    """_slice_kinematics slices the posed leg with the other per-sample arrays: the pose of the
+    repetition's own angles, which the subject's gravity reuses."""
+    from protocol.geometry import cylinder_kinematics
+    from protocol.session.adapt import _slice_kinematics
+    from subjects.leg import shank_pose
+
+    program = build_program(_config(tmp_path))
+    knee, hip, ankle = np.linspace(90, 45, 400), np.linspace(88, 92, 400), np.linspace(-2, 2, 400)
+    kin = cylinder_kinematics(program.geometry, program.model, knee, hip, ankle, seated_hip_flexion_deg=90.0)
+    part = _slice_kinematics(kin, 100, 250, 400)
+    own = shank_pose(program.model, hip[100:250], knee[100:250], ankle[100:250])
+    for name in ("hip", "knee", "shank_dir", "thigh_dir"):
+        assert getattr(part.pose, name).tobytes() == getattr(own, name).tobytes(), name
+    assert part.torque_per_N.tobytes() == kin.torque_per_N[100:250].tobytes()
