@@ -36,6 +36,7 @@ from numba import njit
 
 from subjects.cohort import Subject
 from subjects.errors import IsotonicError
+from subjects.interpolation import between
 from subjects.noise import colored_noise, noise_length, shaped_noise, shaping_gain
 
 if TYPE_CHECKING:  # only the type is needed here (mvc_trial imports movement where it runs)
@@ -89,18 +90,6 @@ def _upsample(values: np.ndarray, in_fs_hz: float, n_out: int, out_fs_hz: float,
 
 
 @njit(cache=True)
-def _between(v0, v1, t0, t1, x):
-    """np.interp inside the segment [t0, t1) (x not on the knot t0), NaN handling included."""
-    slope = (v1 - v0) / (t1 - t0)
-    u = slope * (x - t0) + v0
-    if np.isnan(u):
-        u = slope * (x - t1) + v1
-        if np.isnan(u) and v0 == v1:
-            u = v0
-    return u
-
-
-@njit(cache=True)
 def _amplitude_at(u, nonlinearity, denominator):
     """``amplitude_of_activation`` of one value (np.clip's rule: NaN kept, a bound kept, -0.0 too)."""
     if not np.isnan(u):
@@ -129,7 +118,7 @@ def _interp_amplitude(t_out, t_in, values, nonlinearity, out):
         else:
             while j < last and t_in[j + 1] <= x:
                 j += 1
-            u = values[j] if j == last or t_in[j] == x else _between(values[j], values[j + 1], t_in[j], t_in[j + 1], x)
+            u = values[j] if j == last or t_in[j] == x else between(values[j], values[j + 1], t_in[j], t_in[j + 1], x)
         out[k] = _amplitude_at(u, nonlinearity, denominator)
 
 
@@ -167,8 +156,8 @@ def _mix(t_in, a_rf, a_vi, lead_s, fs_hz, nonlinearity, c_rf, c_vi, crosstalk, g
                 u_rf = a_rf[j]
                 u_vi = a_vi[j]
             else:
-                u_rf = _between(a_rf[j], a_rf[j + 1], t_in[j], t_in[j + 1], x)
-                u_vi = _between(a_vi[j], a_vi[j + 1], t_in[j], t_in[j + 1], x)
+                u_rf = between(a_rf[j], a_rf[j + 1], t_in[j], t_in[j + 1], x)
+                u_vi = between(a_vi[j], a_vi[j + 1], t_in[j], t_in[j + 1], x)
         v = _amplitude_at(u_rf, nonlinearity, denominator) * c_rf[k]
         v = v + (crosstalk * _amplitude_at(u_vi, nonlinearity, denominator)) * c_vi[k]
         v = v * gain

@@ -39,6 +39,7 @@ import numpy as np
 from numba import njit
 
 from subjects.errors import IsotonicError
+from subjects.interpolation import interp_columns
 
 DEFAULT_DT_S = 0.1
 
@@ -226,4 +227,9 @@ def capacity_at_samples(capacity_steps: np.ndarray, n_samples: int, fs_hz: float
     cap = np.asarray(capacity_steps, float)
     t_steps = np.arange(cap.shape[0]) * dt_s
     t = np.arange(n_samples) / fs_hz
-    return np.stack([np.interp(t, t_steps, cap[:, i]) for i in range(cap.shape[1])], axis=1)
+    if cap.ndim != 2 or cap.shape[0] == 0:  # refused as before (np.interp needs a knot)
+        return np.stack([np.interp(t, t_steps, cap[:, i]) for i in range(cap.shape[1])], axis=1)
+    # Every compartment's np.interp in one pass (one segment search for all, the same numbers).
+    out = np.empty((n_samples, cap.shape[1]))
+    interp_columns(t, t_steps, np.ascontiguousarray(cap), out)
+    return out
