@@ -306,18 +306,31 @@ def _add_pattern(forces, level, pattern, f_avail, new_forces, activation):
 
 
 @njit(cache=True)
-def _opensim_rows(A3, A):
-    """TABLE III moment arms (T, 3, n) in OpenSim rows (T, 5, n), in one pass: hip flexion
-    ``-A3[:, 0]`` (TABLE III: + hip extensor), adduction and rotation 0, knee ``A3[:, 1]`` (+ knee
-    flexor in both), ankle dorsiflexion ``-A3[:, 2]`` (TABLE III: + plantarflexor)."""
-    T, _, n = A3.shape
+def _opensim_rows_of_terms(values, joints, muscles, scale, scaled, A):
+    """TABLE III moment arms in OpenSim rows (T, 5, n) from the terms of
+    :func:`subjects.moment_arms.moment_arm_terms` ((m, T), unscaled), in one pass: the numbers of
+    :func:`subjects.moment_arms.moment_arms` (each element, the zeros too, times ``scale`` where
+    ``scaled``) put in OpenSim rows: hip flexion ``-A3[:, 0]`` (TABLE III: + hip extensor; -0.0
+    where zero), adduction and rotation 0, knee ``A3[:, 1]`` (+ knee flexor in both), ankle
+    dorsiflexion ``-A3[:, 2]`` (TABLE III: + plantarflexor)."""
+    T, _, n = A.shape
+    zero = 0.0 * scale if scaled else 0.0
     for t in range(T):
         for i in range(n):
-            A[t, 0, i] = -A3[t, 0, i]
+            A[t, 0, i] = -zero
             A[t, 1, i] = 0.0
             A[t, 2, i] = 0.0
-            A[t, 3, i] = A3[t, 1, i]
-            A[t, 4, i] = -A3[t, 2, i]
+            A[t, 3, i] = zero
+            A[t, 4, i] = -zero
+        for q in range(values.shape[0]):
+            v = values[q, t] * scale if scaled else values[q, t]
+            j = joints[q]
+            if j == 0:
+                A[t, 0, muscles[q]] = -v
+            elif j == 1:
+                A[t, 3, muscles[q]] = v
+            else:
+                A[t, 4, muscles[q]] = -v
 
 
 def _block_mean(values: np.ndarray, fs_hz: float, dt_s: float) -> np.ndarray:
@@ -406,6 +419,10 @@ class Geometry:
     max_active_force_N: np.ndarray  # (T, n): fresh force at full activation (f-l, f-v, pennation)
     passive_force_N: np.ndarray  # (T, n)
     clipped_samples: int = 0
+    #: Rows of ``moment_arms_m`` (:data:`COORDINATES`) that are zero at every posture because the
+    #: body has no moment arms about them (written so), e.g. the nine-muscle model's hip adduction
+    #: and rotation: the recruitment leaves them out without looking (solve_recruitment_rows).
+    zero_coordinates: tuple[int, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -571,7 +588,8 @@ class Body:
         return out, pressed
 
     def respond(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, device_torques_Nm, state: BodyState, *,
-                fs_hz: float = 200.0, cocontraction_factor: np.ndarray | float | None = 1.0, dt_s: float = DEFAULT_DT_S) -> tuple[BodyResponse, BodyState]:
+                fs_hz: float = 200.0, cocontraction_factor: np.ndarray | float | None = 1.0, dt_s: float = DEFAULT_DT_S,
+                gravity_Nm: np.ndarray | None = None) -> tuple[BodyResponse, BodyState]:
         """The body's response over a stretch of samples (a set, a practice block) and the state after it.
 
         Parameters
@@ -586,13 +604,15 @@ class Body:
         cocontraction_factor : array_like, shape (T,), or float, or None
             Repetition (and set) factor of the co-contraction level
             (:func:`subjects.response.cocontraction_factors`); None: pure static optimisation.
+        gravity_Nm : ndarray, shape (T, 3), optional
+            :func:`subjects.leg.gravity_torques` at these postures when already known (:meth:`demand`).
         """
         hip = np.atleast_1d(np.asarray(hip_flexion_deg, float))
         knee = np.atleast_1d(np.asarray(knee_flexion_deg, float))
         ankle = np.atleast_1d(np.asarray(ankle_dorsiflexion_deg, float))
         T = hip.shape[0]
         dev = np.reshape(np.asarray(device_torques_Nm, float), (T, 3))
-        demand, pressed = self.demand(hip, knee, ankle, dev)
+        demand, pressed = self.demand(hip, knee, ankle, dev, gravity_Nm=gravity_Nm)
         geo = self.geometry(hip, knee, ankle, fs_hz=fs_hz)
         comp = self.compartment_of_muscles()
         factor = None if cocontraction_factor is None else np.broadcast_to(np.asarray(cocontraction_factor, float), (T,))
@@ -629,8 +649,12 @@ class Body:
         A = geo.moment_arms_m
         F_act = cap * geo.max_active_force_N
         rows = list(_SOLVER_ROWS)
-        M, b, lower, ineq = self.recruitment_problem(geo, demand, cap, factor, load)
-        rec = solve_recruitment(M, b, lower, inequality=ineq)
+        if factor is None and geo.zero_coordinates:
+            rec, b = self._solve_given_rows(geo, demand, F_act)
+            lower, ineq = None, self.support == "contact"
+        else:
+            M, b, lower, ineq = self.recruitment_problem(geo, demand, cap, factor, load)
+            rec = solve_recruitment(M, b, lower, inequality=ineq)
         x = rec.activation
         # M x - b: the solver's residual (its inequality row is max(0, .) where inactive, and the max
         # below covers the active samples too), recomputed only where some samples were solved again.
@@ -653,6 +677,24 @@ class Body:
             res[:, 0] = np.maximum(res[:, 0], 0.0)
         moments = np.einsum("tji,ti->tj", A, forces)
         return forces, x, feas, moments, res[:, [0, 3, 4]]
+
+    def _solve_given_rows(self, geo: Geometry, demand: np.ndarray, F_act: np.ndarray):
+        """:meth:`recruitment_problem` (no co-contraction floors) and its :func:`solve_recruitment`
+        without the solver rows of ``geo.zero_coordinates``: only the other rows of ``M`` are
+        assembled and solved (:func:`subjects.recruitment.solve_recruitment_rows`), the same
+        Recruitment and ``b``, bit for bit. Saves building the zero rows, looking for them over every
+        sample and copying the other rows out (~7 ms a nine-muscle session)."""
+        from subjects.recruitment import solve_recruitment_rows
+
+        A = np.ascontiguousarray(geo.moment_arms_m)
+        T, k, n = A.shape
+        positions = [r for r, j in enumerate(_SOLVER_ROWS) if j not in geo.zero_coordinates]
+        M_rows = np.empty((T, len(positions), n))
+        passive = np.empty((T, k))
+        _assemble(A, np.ascontiguousarray(F_act), np.ascontiguousarray(geo.passive_force_N), np.array([_SOLVER_ROWS[r] for r in positions], np.int64),
+                  M_rows, passive)
+        b = self.active_demand(demand, passive)[:, list(_SOLVER_ROWS)]
+        return solve_recruitment_rows(M_rows, positions, k, b, inequality=self.support == "contact"), b
 
     def _fixed_problem(self, geo: Geometry, cap: np.ndarray) -> "_FixedProblem":
         """What :meth:`recruitment_problem` builds that does not depend on the demand (no
@@ -835,15 +877,19 @@ class NineMuscleBody(Body):
         return tuple(m.group for m in self.subject.model.muscles)
 
     def geometry(self, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, *, fs_hz: float | None = None) -> Geometry:
-        from subjects.moment_arms import moment_arms
+        from subjects.moment_arms import moment_arm_terms
 
-        A3 = np.atleast_3d(moment_arms(self.subject.model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg))
-        if A3.ndim == 2:
-            A3 = A3[None]
-        T, _, n = A3.shape
+        # TABLE III's terms placed straight into the OpenSim rows (postures (T,)): moment_arms'
+        # zeroed (T, 3, n) array, its scaling pass and the copy into OpenSim rows are not made.
+        model = self.subject.model
+        values, joints, muscles = moment_arm_terms(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
+        values = values.reshape(values.shape[0], -1)
+        T, n = values.shape[1], len(model.muscles)
         A = np.empty((T, 5, n))
-        _opensim_rows(A3, A)
-        return Geometry(moment_arms_m=A, max_active_force_N=np.broadcast_to(self.subject.f_max_N, (T, n)).copy(), passive_force_N=np.zeros((T, n)))
+        scale = float(model.moment_arm_scale)
+        _opensim_rows_of_terms(values, joints, muscles, scale, scale != 1.0, A)
+        return Geometry(moment_arms_m=A, max_active_force_N=np.broadcast_to(self.subject.f_max_N, (T, n)).copy(), passive_force_N=np.zeros((T, n)),
+                        zero_coordinates=(COORDINATES.index("hip_adduction"), COORDINATES.index("hip_rotation")))
 
     def _recruit(self, geo: Geometry, demand: np.ndarray, cap: np.ndarray, factor, load=None):
         from subjects.response import cocontraction_pattern_rows
