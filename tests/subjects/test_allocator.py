@@ -17,7 +17,10 @@ GLIBC = sys.platform.startswith("linux") and allocator._mallopt() is not None
 # Arrays of growing size made and dropped, as a session's blocks of different lengths are: with
 # glibc's defaults each one above the (adaptive) mmap threshold is mapped afresh and unmapped.
 _FAULTS = """
-import resource, numpy as np
+import ctypes, resource, numpy as np
+# 4 KiB pages only (PR_SET_THP_DISABLE): with transparent huge pages a fault may map 2 MiB, and how
+# many it does depends on the machine's free memory, not on the allocator.
+ctypes.CDLL(None, use_errno=True).prctl(41, 1, 0, 0, 0)
 {setup}
 np.ones(10)
 before = resource.getrusage(resource.RUSAGE_SELF).ru_minflt
@@ -39,8 +42,8 @@ def _faults(setup: str) -> int:
 def test_freed_pages_are_reused_instead_of_faulted_in_again():
     default = _faults("")
     kept = _faults("from subjects.allocator import keep_freed_memory\nassert keep_freed_memory()")
-    # 40 arrays of 2,000-3,900 pages each: with the defaults, many are faulted in afresh (about
-    # 30,000 faults here); with the setting only the heap's growth is (about 2,300).
+    # 40 arrays of 2,000-3,900 pages each: with the defaults they are faulted in afresh (about
+    # 116,000 faults here); with the setting only the heap's growth is (about 3,800).
     assert default > 15_000
     assert kept < default / 5
 
