@@ -74,14 +74,10 @@ def moment_arms(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_dorsif
         Rows hip, knee, ankle; columns the muscles in TABLE I order; metres, TABLE III signs,
         multiplied by ``model.moment_arm_scale``.
     """
-    if check:
-        check_posture(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
-    theta = table3_angles_rad(hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg)
-    out = np.zeros(theta.shape[:-1] + (3, len(model.muscles)))
-    names = model.muscle_names
-    for term in model.moment_arms:
-        j = JOINTS.index(term.joint)
-        out[..., j, names.index(term.muscle)] = _evaluate(term.form, term.params, theta[..., j])
+    values, joints, muscles = moment_arm_terms(model, hip_flexion_deg, knee_flexion_deg, ankle_dorsiflexion_deg, check=check)
+    out = np.zeros(values.shape[1:] + (3, len(model.muscles)))
+    for v, j, i in zip(values, joints, muscles):
+        out[..., j, i] = v
     if model.moment_arm_scale != 1.0:
         out *= model.moment_arm_scale
     return out
@@ -106,7 +102,9 @@ def moment_arm_terms(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_d
     names = model.muscle_names
     joints = np.array([JOINTS.index(t.joint) for t in model.moment_arms], np.int64)
     muscles = np.array([names.index(t.muscle) for t in model.moment_arms], np.int64)
-    values = np.stack([_evaluate(t.form, t.params, theta[..., j]) for t, j in zip(model.moment_arms, joints)])
+    values = np.empty((len(joints),) + theta.shape[:-1])
+    for q, (t, j) in enumerate(zip(model.moment_arms, joints)):
+        values[q] = _evaluate(t.form, t.params, theta[..., j])
     return values, joints, muscles
 
 
