@@ -17,6 +17,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from subjects.errors import IsotonicError
 from subjects.model import LegModel
 
 
@@ -137,8 +138,6 @@ def gravity_torques(model: LegModel, hip_flexion_deg, knee_flexion_deg, ankle_do
         sin_thigh, sin_shank = np.sin(h), np.sin(shank_angle)
     else:  # _unit's first component is np.sin of the same angles
         if np.shape(pose.thigh_dir)[:-1] != h.shape or np.shape(pose.shank_dir)[:-1] != h.shape:
-            from subjects.errors import IsotonicError
-
             raise IsotonicError(f"the pose given to gravity_torques has shape {np.shape(pose.thigh_dir)[:-1]}, the angles {h.shape}")
         sin_thigh, sin_shank = pose.thigh_dir[..., 0], pose.shank_dir[..., 0]
     sin_foot_com = np.sin(foot_angle - np.deg2rad(an.foot_com_angle_deg))

@@ -85,13 +85,12 @@ def test_rod_position_of_a_posed_leg_is_the_kinematics_rod_position(geometry, no
 
 def _previous_cylinder_kinematics(geometry, model, knee, hip, ankle, seated_hip_flexion_deg):
     """cylinder_kinematics as array expressions (before its compiled kernel): the reference."""
-    from protocol.geometry import chair_pivot_m
+    from protocol.geometry import chair_pivot_m, rod_eye_m
     from subjects.leg import shank_force_torques, shank_pose
 
     pivot = chair_pivot_m(geometry, model, seated_hip_flexion_deg)
     pose = shank_pose(model, hip, np.asarray(knee, float), ankle)
-    normal = np.stack([-pose.shank_dir[..., 1], pose.shank_dir[..., 0]], axis=-1)
-    eye = pose.knee + geometry.shank_attach_m * pose.shank_dir + geometry.shank_attach_offset_m * normal
+    eye = rod_eye_m(geometry, pose)
     span = eye - pivot
     length = np.linalg.norm(span, axis=-1)
     direction = span / length[..., None]
