@@ -182,3 +182,22 @@ def test_a_subject_with_no_feasible_set_is_excluded_and_the_cohort_goes_on(tmp_p
     assert out["status"] == "excluded" and "no set" in out["reason"]
     (row,) = read_participants(tmp_path)
     assert "no set of the plan is feasible" in row["excluded_reason"]
+
+
+def test_plan_digest_is_remembered_per_plan_object_only():
+    import dataclasses
+    import hashlib
+
+    from protocol.geometry import load_geometry
+    from protocol.planning import cylinder_limits, plan as make_plan
+    from protocol.session.program import plan_digest
+    from subjects.model import load_model
+
+    def canonical(p):
+        return hashlib.sha256(json.dumps(p.to_dict(), sort_keys=True, default=float).encode()).hexdigest()
+
+    a = make_plan(load_model(), load_geometry(), cylinder_limits(None), f5d_N=[150.0, 300.0], benchmark_f5d_N=[])
+    assert plan_digest(a) == plan_digest(a) == canonical(a)
+    # Another plan object (another value) gets its own digest, never the one remembered for `a`.
+    b = dataclasses.replace(a, software_version=a.software_version + "-other")
+    assert plan_digest(b) == canonical(b) != plan_digest(a)
